@@ -1,0 +1,102 @@
+"""The ``edgecomp`` command line.
+
+Each sub-command lives in its own module under :mod:`edgecomp.commands` and
+is imported only when it runs, so ``edgecomp run`` on an edge box never
+imports the trainer's heavy dependencies. A command module provides
+
+- ``HELP``: one line for the command list,
+- ``DESCRIPTION``: the text of its ``--help``,
+- ``add_arguments(parser)`` and ``run(args) -> int``.
+
+Exit status: 0 success, 1 internal error, 2 bad input or usage (nothing written).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from . import __version__
+
+# name -> module (lazy registry, like python-can's interface table)
+COMMANDS = {
+    "simulate": "edgecomp.commands.simulate",
+    "identify": "edgecomp.commands.identify",
+    "robots": "edgecomp.commands.robots",
+}
+
+EPILOG = """\
+Typical session:
+  edgecomp simulate --robot kuka-kr300-r2500 --kind pose --n 50 --out train.csv
+  edgecomp simulate --robot kuka-kr300-r2500 --kind point --n 200 --seed 2 --true --out hold.csv
+  edgecomp identify --robot kuka-kr300-r2500 --data train.csv --holdout hold.csv --out cal.json
+
+Units: files use mm and degrees (as their headers say); inside, m and rad.
+Run 'edgecomp COMMAND --help' for a command's options.
+"""
+
+
+def _load(name: str):
+    return importlib.import_module(COMMANDS[name])
+
+
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="edgecomp",
+        description="Absolute-accuracy compensation for industrial robots: "
+        "calibrate from laser-tracker data, deploy one ONNX compensator at the edge.",
+        epilog=EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("--version", action="version", version=f"edgecomp {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, modname in COMMANDS.items():
+        if name == command:
+            mod = _load(name)
+            p = sub.add_parser(
+                name,
+                help=mod.HELP,
+                description=mod.DESCRIPTION,
+                formatter_class=argparse.RawDescriptionHelpFormatter,
+            )
+            mod.add_arguments(p)
+            p.set_defaults(_run=mod.run)
+        else:
+            try:
+                help_ = _load(name).HELP
+            except ImportError:  # pragma: no cover - a command whose extra is missing
+                help_ = "(needs an optional extra; see README)"
+            sub.add_parser(name, help=help_, add_help=False)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    from runtime.errors import EdgecompError, InputError, MissingExtraError
+    from runtime.fileio import OutputExistsError
+
+    argv = sys.argv[1:] if argv is None else list(argv)
+    command = next((a for a in argv if not a.startswith("-")), None)
+    if command not in COMMANDS:
+        command = None
+    parser = build_parser(command)
+    args = parser.parse_args(argv)
+    if getattr(args, "_run", None) is None:
+        parser.print_help()
+        return 0 if not argv else 2
+    prog = f"edgecomp {args.command}"
+    try:
+        return int(args._run(args) or 0)
+    except (InputError, OutputExistsError, FileNotFoundError, MissingExtraError) as e:
+        print(f"{prog}: error: {e}", file=sys.stderr)
+        return 2
+    except EdgecompError as e:
+        print(f"{prog}: error: {e}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print(f"{prog}: interrupted; nothing was written", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    raise SystemExit(main())

@@ -1,0 +1,1 @@
+"""One module per ``edgecomp`` sub-command (see :mod:`edgecomp.cli`)."""
