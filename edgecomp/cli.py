@@ -4,7 +4,6 @@ Each sub-command lives in its own module under :mod:`edgecomp.commands` and
 is imported only when it runs, so ``edgecomp run`` on an edge box never
 imports the trainer's heavy dependencies. A command module provides
 
-- ``HELP``: one line for the command list,
 - ``DESCRIPTION``: the text of its ``--help``,
 - ``add_arguments(parser)`` and ``run(args) -> int``.
 
@@ -19,11 +18,12 @@ import sys
 
 from . import __version__
 
-# name -> module (lazy registry, like python-can's interface table)
+# name -> (module, one-line help): a lazy registry, like python-can's interface
+# table; a module is imported only when its command runs.
 COMMANDS = {
-    "simulate": "edgecomp.commands.simulate",
-    "identify": "edgecomp.commands.identify",
-    "robots": "edgecomp.commands.robots",
+    "robots": ("edgecomp.commands.robots", "list the built-in robot models, or show one"),
+    "simulate": ("edgecomp.commands.simulate", "measurements from the built-in simulated robot"),
+    "identify": ("edgecomp.commands.identify", "identify the robot's geometry (DH, base, tool) from tracker data"),
 }
 
 EPILOG = """\
@@ -38,7 +38,7 @@ Run 'edgecomp COMMAND --help' for a command's options.
 
 
 def _load(name: str):
-    return importlib.import_module(COMMANDS[name])
+    return importlib.import_module(COMMANDS[name][0])
 
 
 def build_parser(command: str | None = None) -> argparse.ArgumentParser:
@@ -51,22 +51,18 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"edgecomp {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for name, modname in COMMANDS.items():
+    for name, (_, help_) in COMMANDS.items():
         if name == command:
             mod = _load(name)
             p = sub.add_parser(
                 name,
-                help=mod.HELP,
+                help=help_,
                 description=mod.DESCRIPTION,
                 formatter_class=argparse.RawDescriptionHelpFormatter,
             )
             mod.add_arguments(p)
             p.set_defaults(_run=mod.run)
         else:
-            try:
-                help_ = _load(name).HELP
-            except ImportError:  # pragma: no cover - a command whose extra is missing
-                help_ = "(needs an optional extra; see README)"
             sub.add_parser(name, help=help_, add_help=False)
     return parser
 

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from .errors import InputError
 from .robot import RobotModel
 from .transforms import euler_xyz_rate_axes, matrix_to_euler_xyz
 
@@ -36,12 +37,18 @@ __all__ = [
 
 
 def check_q(robot: RobotModel, q) -> np.ndarray:
-    """Validate joint vectors: float64 array of shape ``(n, dof)`` (1-D input becomes ``(1, dof)``)."""
+    """Validate joint vectors: float64 array of shape ``(n, dof)`` (1-D input becomes ``(1, dof)``).
+
+    Raises
+    ------
+    InputError
+        (a ``ValueError``) when the shape does not fit the robot.
+    """
     q = np.asarray(q, dtype=np.float64)
     if q.ndim == 1:
         q = q[None, :]
     if q.ndim != 2 or q.shape[1] != robot.dof:
-        raise ValueError(f"q must have shape (n, {robot.dof}) for {robot.name}, got {q.shape}")
+        raise InputError(f"q must have shape (n, {robot.dof}) for {robot.name}, got {q.shape}")
     return q
 
 
@@ -118,6 +125,17 @@ def fk_point(robot: RobotModel, q) -> np.ndarray:
     return T[:, :3, :3] @ robot.T_flange_tool[:3, 3] + T[:, :3, 3]
 
 
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``np.cross`` over the last axis of two ``(..., 3)`` arrays, without its per-call overhead."""
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
+    np.subtract(a1 * b2, a2 * b1, out=out[..., 0])
+    np.subtract(a2 * b0, a0 * b2, out=out[..., 1])
+    np.subtract(a0 * b1, a1 * b0, out=out[..., 2])
+    return out
+
+
 def _axes(robot: RobotModel, F: np.ndarray):
     """Per joint: (joint axis, point on it, 'alpha/a' axis, point on it), each ``(n, dof, 3)``."""
     if robot.convention == "mdh":
@@ -144,9 +162,10 @@ def jacobian(robot: RobotModel, q, *, F=None) -> np.ndarray:
     Tf = F[:, -1]
     p = Tf[:, :3, :3] @ robot.T_flange_tool[:3, 3] + Tf[:, :3, 3]
     s = robot.sign[None, :, None]
-    Jv = np.cross(z, p[:, None, :] - oz) * s
-    Jw = z * s
-    return np.concatenate([Jv, Jw], axis=2).transpose(0, 2, 1)
+    J = np.empty((F.shape[0], 6, F.shape[1] - 1))
+    J[:, :3] = (_cross(z, p[:, None, :] - oz) * s).transpose(0, 2, 1)
+    J[:, 3:] = (z * s).transpose(0, 2, 1)
+    return J
 
 
 def identification_jacobian(robot: RobotModel, q, *, F=None) -> np.ndarray:
@@ -171,10 +190,10 @@ def identification_jacobian(robot: RobotModel, q, *, F=None) -> np.ndarray:
     P = p[:, None, :]
     J = np.zeros((n, 6, 4 * dof + 12))
     cols = np.zeros((n, dof, 4, 6))
-    cols[:, :, 0, :3] = np.cross(x, P - ox)  # alpha
+    cols[:, :, 0, :3] = _cross(x, P - ox)  # alpha
     cols[:, :, 0, 3:] = x
     cols[:, :, 1, :3] = x  # a
-    cols[:, :, 2, :3] = np.cross(z, P - oz)  # theta
+    cols[:, :, 2, :3] = _cross(z, P - oz)  # theta
     cols[:, :, 2, 3:] = z
     cols[:, :, 3, :3] = z  # d
     J[:, :, : 4 * dof] = cols.reshape(n, 4 * dof, 6).transpose(0, 2, 1)
@@ -183,7 +202,7 @@ def identification_jacobian(robot: RobotModel, q, *, F=None) -> np.ndarray:
     tb = robot.T_world_base[:3, 3]
     Eb = euler_xyz_rate_axes(matrix_to_euler_xyz(robot.T_world_base[:3, :3]))
     J[:, :3, b0 : b0 + 3] = np.eye(3)
-    J[:, :3, b0 + 3 : b0 + 6] = np.cross(Eb.T[None, :, :], (p - tb)[:, None, :]).transpose(0, 2, 1)
+    J[:, :3, b0 + 3 : b0 + 6] = _cross(Eb.T[None, :, :], (p - tb)[:, None, :]).transpose(0, 2, 1)
     J[:, 3:, b0 + 3 : b0 + 6] = Eb
     # tool: T_flange_tool = Trans(xyz) Rot(rpy); the tool point moves with xyz only
     t0 = b0 + 6

@@ -187,11 +187,15 @@ def load_robot(path: str | Path) -> RobotModel:
     """
     path = resolve_robot_path(path)
     try:
-        raw = path.read_bytes().decode("utf-8")
-    except UnicodeDecodeError as e:
-        raise RobotFileError(f"{path}: not UTF-8 text (byte {e.start})") from None
+        blob = path.read_bytes()
     except OSError as e:
         raise RobotFileError(f"{path}: cannot read: {e.strerror}") from None
+    try:
+        raw = blob.decode("utf-8")
+    except UnicodeDecodeError as e:
+        line = blob.count(b"\n", 0, e.start) + 1
+        col = e.start - (blob.rfind(b"\n", 0, e.start) + 1) + 1
+        raise RobotFileError(f"{path}: line {line}, column {col}: not UTF-8 text (byte {e.start})") from None
     try:
         data = tomllib.loads(raw)
     except tomllib.TOMLDecodeError as e:
@@ -226,6 +230,8 @@ _JOINT_KEYS = {"alpha_deg", "a_mm", "d_mm", "theta_offset_deg", "sign", "limits_
 def robot_from_dict(data: dict, *, source: str = "<dict>") -> RobotModel:
     """Build a :class:`RobotModel` from the parsed TOML structure of a robot file."""
     w = source
+    if not isinstance(data, dict):
+        raise RobotFileError(f"{w}: expected a table of robot keys, got {type(data).__name__}")
     if not isinstance(data.get("name"), str) or not data["name"]:
         raise RobotFileError(f"{w}: 'name' must be a non-empty string")
     conv = data.get("convention")
@@ -237,6 +243,9 @@ def robot_from_dict(data: dict, *, source: str = "<dict>") -> RobotModel:
     unknown_top = set(data) - {"name", "convention", "joints", "tool", "base", "description", "reference"}
     if unknown_top:
         raise RobotFileError(f"{w}: unknown key(s) {sorted(unknown_top)}")
+    for k in ("description", "reference"):
+        if k in data and not isinstance(data[k], str):
+            raise RobotFileError(f"{w}: '{k}' must be a string, got {data[k]!r}")
     cols = {k: [] for k in ("alpha", "a", "d", "theta_offset", "sign", "limits")}
     for i, j in enumerate(joints, start=1):
         jw = f"{w}: joints[{i}]"

@@ -152,20 +152,37 @@ def matrix_from_rotvec(w):
     return np.eye(3) + a * K + b * (K @ K)
 
 
+_VI, _VJ = np.array([2, 0, 1]), np.array([1, 2, 0])
+
+
 def rotvec_from_matrix(R):
     """Rotation matrices ``(..., 3, 3)`` to rotation vectors ``(..., 3)`` [rad].
 
-    Accurate near the identity (the case for pose residuals) and valid up to,
-    but excluding, a rotation of pi.
+    The angle is in ``[0, pi]``. Accurate near the identity (the case for
+    pose residuals) and near ``pi``, where the axis is taken from the
+    symmetric part of ``R`` (at exactly ``pi`` either sign of the axis is a
+    valid answer).
     """
     R = np.asarray(R, dtype=np.float64)
-    v = 0.5 * np.stack(
-        [R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]],
-        axis=-1,
-    )
-    s = np.linalg.norm(v, axis=-1)
-    c = 0.5 * (np.trace(R, axis1=-2, axis2=-1) - 1.0)
+    v = 0.5 * (R[..., _VI, _VJ] - R[..., _VJ, _VI])
+    s = np.sqrt(np.einsum("...i,...i->...", v, v))
+    c = 0.5 * (R[..., 0, 0] + R[..., 1, 1] + R[..., 2, 2] - 1.0)
     th = np.arctan2(s, c)
     small = s < 1e-12
     scale = np.where(small, 1.0 + th**2 / 6.0, th / np.where(small, 1.0, s))
-    return v * scale[..., None]
+    w = v * scale[..., None]
+    near_pi = c < -0.5
+    if near_pi.any():
+        # sin(th) is small there and v loses relative accuracy: the axis u
+        # follows from (R + R^T) / 2 - c I = (1 - c) u u^T instead.
+        Rn, cn, vn, thn = R[near_pi], c[near_pi], v[near_pi], th[near_pi]
+        B = 0.5 * (Rn + np.swapaxes(Rn, -1, -2)) - cn[:, None, None] * np.eye(3)
+        diag = np.diagonal(B, axis1=-2, axis2=-1)
+        k = np.argmax(diag, axis=-1)
+        col = np.take_along_axis(B, k[:, None, None], axis=-1)[..., 0]
+        u = col / np.linalg.norm(col, axis=-1, keepdims=True)
+        flip = np.einsum("...i,...i->...", u, vn) < 0.0
+        u = np.where(flip[:, None], -u, u)
+        w = w.copy()
+        w[near_pi] = u * thn[:, None]
+    return w

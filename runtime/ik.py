@@ -1,0 +1,370 @@
+"""Inverse kinematics: damped least squares, batched, locked to the seed's branch.
+
+Pure numpy. All ``n`` targets iterate together (finished ones are masked
+out), so a thousand targets cost little more than one.
+
+Method (Levenberg-Marquardt style damped least squares):
+
+- error in the world frame: ``e = [p_target - p; rotvec(R_target R^T)]``
+  (position-only: the first three rows), rows scaled by ``weights``;
+- step ``dq = beta c + J^T (J J^T + lam I)^-1 (e - beta J c)`` with
+  ``c = q_seed - q``: the damped minimum-norm step that, for redundant
+  problems, also pulls the null-space motion back toward the seed, so the
+  answer is the solution locally nearest to the seed (``beta = damping /
+  (damping + lam)`` fades the pull out while the damping is high);
+- adaptive damping ``lam`` per target: a step is accepted only if it lowers
+  the weighted error (and keeps the branch), then ``lam`` shrinks tenfold;
+  otherwise ``lam`` grows tenfold and the step is retried. A target whose
+  ``lam`` exceeds ``1e8`` has stalled (unreachable, or blocked by a limit or
+  the branch) and stops;
+- steps are scaled so no joint moves more than ``max_step_rad``; joints at a
+  limit whose step points outward are frozen for that step, and the result
+  is clipped to ``robot.limits``.
+
+Branch locking. The *configuration sign* is the sign of a determinant that
+changes only where the arm passes a singularity:
+
+- 6 joints (full pose or position-only): ``det`` of the 6x6 geometric
+  Jacobian (its sign is independent of reference point and world frame; it
+  flips at the shoulder, elbow and wrist singularities of a 6R arm);
+- 7 joints: ``det`` of the 6x6 minor without the joint that moves most in
+  the seed's self-motion (the 6R arm obtained by holding that joint);
+- otherwise, when the task Jacobian is square (e.g. 3 joints,
+  position-only): its ``det``; for any other redundant problem there is no
+  discrete branch and only the pull toward the seed applies.
+
+A step that would change the sign is rejected. A configuration within
+``1e-10`` (Hadamard ratio ``|det| / prod(column norms)``) of a singularity
+has no sign: it may be reached but not crossed; a seed at a singularity
+takes the branch of the first non-singular configuration it reaches.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .errors import InputError
+from .kinematics import frames, jacobian
+from .robot import RobotModel
+from .transforms import rotvec_from_matrix
+
+__all__ = ["IKResult", "ik", "config_sign"]
+
+_LAM_MIN = 1e-12
+_DOWN = 0.01
+_LAM_MAX = 1e8
+_SING_TOL = 1e-10
+_ORTHO_TOL = 1e-6
+
+
+@dataclass(frozen=True)
+class IKResult:
+    """Result of :func:`ik` for ``n`` targets.
+
+    Attributes
+    ----------
+    q : ndarray, shape (n, dof)
+        Joint solution [rad] (the best iterate if not converged), within limits.
+    converged : ndarray, shape (n,), bool
+        Position and orientation errors below tolerance, within joint limits
+        and on the seed's branch.
+    iterations : ndarray, shape (n,), int
+        Iterations spent (accepted and rejected steps).
+    pos_err : ndarray, shape (n,)
+        Final tool point position error [m].
+    rot_err : ndarray, shape (n,)
+        Final orientation error [rad] (0 for position-only).
+    branch_kept : ndarray, shape (n,), bool
+        The configuration sign of ``q`` equals the seed's (true where either
+        is singular or the problem has no discrete branch).
+    """
+
+    q: np.ndarray
+    converged: np.ndarray
+    iterations: np.ndarray
+    pos_err: np.ndarray
+    rot_err: np.ndarray
+    branch_kept: np.ndarray
+
+
+# -- input checks --------------------------------------------------------------
+def _check_target(target, position_only: bool) -> np.ndarray:
+    t = np.asarray(target, dtype=np.float64)
+    if position_only:
+        if t.ndim == 1:
+            t = t[None, :]
+        if t.ndim != 2 or t.shape[1] != 3:
+            raise InputError(f"position-only target must have shape (n, 3) [m], got {t.shape}")
+    else:
+        if t.ndim == 2:
+            t = t[None]
+        if t.ndim != 3 or t.shape[1:] != (4, 4):
+            raise InputError(f"target must have shape (n, 4, 4) (tool poses, world frame), got {t.shape}")
+    bad = ~np.isfinite(t.reshape(t.shape[0], -1)).all(axis=1)
+    if bad.any():
+        raise InputError(f"target[{int(np.flatnonzero(bad)[0])}]: not finite")
+    if not position_only and t.shape[0]:
+        R = t[:, :3, :3]
+        dev = np.abs(np.swapaxes(R, 1, 2) @ R - np.eye(3)).max(axis=(1, 2))
+        det = np.linalg.det(R)
+        bad = (dev > _ORTHO_TOL) | (det < 0)
+        if bad.any():
+            i = int(np.flatnonzero(bad)[0])
+            raise InputError(
+                f"target[{i}]: rotation part is not a proper rotation "
+                f"(max |R^T R - I| = {dev[i]:.3g}, det = {det[i]:.6g})"
+            )
+    return t
+
+
+def _check_seed(robot: RobotModel, q_seed, n: int) -> np.ndarray:
+    q = np.asarray(q_seed, dtype=np.float64)
+    if q.ndim == 1:
+        q = q[None, :]
+    if q.ndim != 2 or q.shape[1] != robot.dof or q.shape[0] not in (1, n):
+        raise InputError(f"q_seed must have shape ({robot.dof},), (1, {robot.dof}) or ({n}, {robot.dof}), got {q.shape}")
+    if not np.isfinite(q).all():
+        raise InputError("q_seed: not finite")
+    return np.array(np.broadcast_to(q, (n, robot.dof)))
+
+
+def _check_weights(weights, rows: int) -> np.ndarray:
+    if weights is None:
+        return np.ones(rows)
+    w = np.asarray(weights, dtype=np.float64)
+    if w.shape != (rows,) or not np.all(np.isfinite(w)) or np.any(w <= 0):
+        raise InputError(f"weights must be {rows} positive finite numbers (x, y, z[, rx, ry, rz]), got {weights!r}")
+    return w
+
+
+# -- configuration sign ----------------------------------------------------------
+def _det_sign(M: np.ndarray) -> np.ndarray:
+    """Sign of ``det M`` (``(m, k, k)``), 0 where the Hadamard ratio is below the singular tolerance."""
+    det = np.linalg.det(M)
+    norms = np.sqrt(np.prod(np.einsum("mij,mij->mj", M, M), axis=1))
+    ratio = np.abs(det) / np.where(norms > 0, norms, 1.0)
+    return np.where((norms > 0) & (ratio > _SING_TOL), np.sign(det), 0.0)
+
+
+class _Config:
+    """Which determinant defines the branch (see the module docstring)."""
+
+    def __init__(self, dof: int, rows: int, J_seed: np.ndarray):
+        self.keep = None
+        if dof == 6:
+            self.mode = "full"
+        elif dof == 7:
+            self.mode = "minor"
+            cols = np.arange(7)
+            ratios = []
+            for k in range(7):
+                M = J_seed[:, :, cols != k]
+                det = np.abs(np.linalg.det(M))
+                ratios.append(det / np.maximum(np.prod(np.linalg.norm(M, axis=1), axis=1), 1e-300))
+            drop = np.argmax(np.stack(ratios, axis=1), axis=1)
+            self.keep = np.array([np.delete(cols, k) for k in range(7)])[drop]  # (n, 6)
+        elif dof == rows:
+            self.mode = "task"
+        else:
+            self.mode = None
+
+    def sign(self, J_full: np.ndarray, J_task: np.ndarray, idx: np.ndarray) -> np.ndarray:
+        if self.mode == "full":
+            return _det_sign(J_full)
+        if self.mode == "minor":
+            return _det_sign(np.take_along_axis(J_full, self.keep[idx][:, None, :], axis=2))
+        if self.mode == "task":
+            return _det_sign(J_task)
+        return np.zeros(J_full.shape[0])
+
+
+def config_sign(robot: RobotModel, q) -> np.ndarray:
+    """Configuration sign of joint vectors for a 6-joint robot (``+1``, ``-1``; 0 at a singularity).
+
+    The sign of the determinant of the 6x6 geometric Jacobian: two
+    configurations with different signs lie on different branches
+    (shoulder / elbow / wrist), which :func:`ik` never crosses.
+
+    Parameters
+    ----------
+    q : array_like, shape (n, 6)
+        Joint angles [rad].
+
+    Returns
+    -------
+    s : ndarray, shape (n,)
+    """
+    if robot.dof != 6:
+        raise InputError(f"config_sign needs a 6-joint robot, {robot.name} has {robot.dof}")
+    return _det_sign(jacobian(robot, q))
+
+
+# -- the solver -------------------------------------------------------------------
+def _evaluate(robot, q, tgt, position_only, w):
+    """Weighted error, task Jacobian, full Jacobian and the unweighted error norms at ``q``."""
+    F = frames(robot, q)
+    J = jacobian(robot, q, F=F)
+    T = F[:, -1] @ robot.T_flange_tool
+    if position_only:
+        e = tgt - T[:, :3, 3]
+        Jt = J[:, :3]
+        rot = np.zeros(q.shape[0])
+    else:
+        dp = tgt[:, :3, 3] - T[:, :3, 3]
+        dr = rotvec_from_matrix(tgt[:, :3, :3] @ np.swapaxes(T[:, :3, :3], 1, 2))
+        e = np.concatenate([dp, dr], axis=1)
+        Jt = J
+        rot = np.linalg.norm(dr, axis=1)
+    pos = np.linalg.norm(e[:, :3], axis=1)
+    ew = e * w
+    Jw = Jt * w[:, None]
+    return ew, Jw, J, pos, rot
+
+
+def _step(Jw, ew, c, lam, beta):
+    """Damped step ``beta c + J^T (J J^T + lam I)^-1 (e - beta J c)``, batched."""
+    r = Jw.shape[1]
+    A = Jw @ np.swapaxes(Jw, 1, 2)
+    A[:, np.arange(r), np.arange(r)] += lam[:, None]
+    rhs = ew - beta[:, None] * np.einsum("mij,mj->mi", Jw, c)
+    y = np.linalg.solve(A, rhs[..., None])[..., 0]
+    return beta[:, None] * c + np.einsum("mij,mi->mj", Jw, y)
+
+
+def ik(
+    robot: RobotModel,
+    target,
+    q_seed,
+    *,
+    position_only: bool = False,
+    tol_pos_m: float = 1e-9,
+    tol_rot_rad: float = 1e-9,
+    max_iter: int = 100,
+    damping: float = 1e-3,
+    max_step_rad: float = 0.2,
+    weights=None,
+) -> IKResult:
+    """Inverse kinematics of the tool frame, batched over ``n`` targets.
+
+    Parameters
+    ----------
+    robot : RobotModel
+    target : array_like, shape (n, 4, 4) or (n, 3)
+        Tool poses ``T_world_tool`` [m], or tool points [m] when
+        ``position_only``; a single ``(4, 4)`` / ``(3,)`` target is ``n = 1``.
+    q_seed : array_like, shape (n, dof) or (dof,)
+        Start configuration [rad]; it fixes the branch. Clipped to the limits.
+    position_only : bool
+        Solve for the tool point only (3 equations, redundant for 6 joints).
+    tol_pos_m, tol_rot_rad : float
+        Convergence tolerances on the position [m] and orientation [rad] error.
+    max_iter : int
+        Iteration limit (accepted and rejected steps count).
+    damping : float
+        Initial damping ``lam`` [m^2 in weighted units], adapted per target.
+    max_step_rad : float
+        Largest change of any joint in one step [rad].
+    weights : array_like, shape (6,) or (3,), optional
+        Row weights of ``[x, y, z, rx, ry, rz]``: the default ones make
+        1 rad of orientation error weigh like 1 m of position error.
+
+    Returns
+    -------
+    IKResult
+        With ``q`` of shape ``(n, dof)``. Never raises on unreachable
+        targets: they come back with ``converged`` false.
+
+    Raises
+    ------
+    InputError
+        On wrongly shaped or non-finite input, or a target whose rotation
+        is not a proper rotation matrix.
+    """
+    rows = 3 if position_only else 6
+    tgt = _check_target(target, position_only)
+    n, dof = tgt.shape[0], robot.dof
+    seed = _check_seed(robot, q_seed, n)
+    w = _check_weights(weights, rows)
+    for name, v in (("tol_pos_m", tol_pos_m), ("tol_rot_rad", tol_rot_rad)):
+        if not (np.isfinite(v) and v >= 0):
+            raise InputError(f"{name} must be a finite number >= 0, got {v!r}")
+    for name, v in (("damping", damping), ("max_step_rad", max_step_rad)):
+        if not (np.isfinite(v) and v > 0):
+            raise InputError(f"{name} must be a finite number > 0, got {v!r}")
+    if isinstance(max_iter, bool) or int(max_iter) != max_iter or max_iter < 0:
+        raise InputError(f"max_iter must be an integer >= 0, got {max_iter!r}")
+    max_iter = int(max_iter)
+
+    lo, hi = robot.limits[:, 0], robot.limits[:, 1]
+    q = np.clip(seed, lo, hi)
+    q_ref = q.copy()
+    step_tol = max(tol_pos_m, tol_rot_rad)
+
+    ew, Jw, J, pos, rot = _evaluate(robot, q, tgt, position_only, w)
+    cfg = _Config(dof, rows, J)
+    all_idx = np.arange(n)
+    sign0 = cfg.sign(J, Jw, all_idx)
+    ref = sign0.copy()
+    merit = np.einsum("mi,mi->m", ew, ew)
+    lam = np.full(n, float(damping))
+    iters = np.zeros(n, dtype=np.int64)
+    pose_ok = (pos <= tol_pos_m) & (rot <= tol_rot_rad)
+    active = ~pose_ok  # at the seed the pull toward it is zero: a solved seed is done
+
+    for _ in range(max_iter):
+        idx = np.flatnonzero(active)
+        if idx.size == 0:
+            break
+        qi, Ji, ei, lami = q[idx], Jw[idx], ew[idx], lam[idx]
+        beta = damping / (damping + lami)
+        c = q_ref[idx] - qi
+        d = _step(Ji, ei, c, lami, beta)
+        # joints at a limit whose step points outward: freeze them and redo the step
+        blocked = ((qi <= lo) & (d < 0)) | ((qi >= hi) & (d > 0))
+        rb = np.flatnonzero(blocked.any(axis=1))
+        if rb.size:
+            free = ~blocked[rb]
+            d[rb] = _step(Ji[rb] * free[:, None, :], ei[rb], c[rb] * free, lami[rb], beta[rb]) * free
+        big = np.abs(d).max(axis=1)
+        d *= np.minimum(1.0, max_step_rad / np.where(big > 0, big, 1.0))[:, None]
+        q_new = np.clip(qi + d, lo, hi)
+
+        ew_n, Jw_n, J_n, pos_n, rot_n = _evaluate(robot, q_new, tgt[idx], position_only, w)
+        merit_n = np.einsum("mi,mi->m", ew_n, ew_n)
+        s_n = cfg.sign(J_n, Jw_n, idx)
+        ref_i = ref[idx]
+        branch_ok = (ref_i == 0) | (s_n == 0) | (s_n == ref_i)
+        small_n = (pos_n <= 0.25 * tol_pos_m) & (rot_n <= 0.25 * tol_rot_rad)
+        ok = branch_ok & ((merit_n < merit[idx]) | small_n) & np.isfinite(merit_n)
+
+        acc = idx[ok]
+        moved = np.abs(q_new[ok] - qi[ok]).max(axis=1)
+        q[acc], ew[acc], Jw[acc], J[acc] = q_new[ok], ew_n[ok], Jw_n[ok], J_n[ok]
+        pos[acc], rot[acc], merit[acc] = pos_n[ok], rot_n[ok], merit_n[ok]
+        ref[acc] = np.where(ref[acc] == 0, s_n[ok], ref[acc])
+        lam[idx] = np.where(ok, np.maximum(lami * _DOWN, _LAM_MIN), lami * 10.0)
+        iters[idx] += 1
+
+        pose_ok_i = (pos[idx] <= tol_pos_m) & (rot[idx] <= tol_rot_rad)
+        # polish: stop once a step no longer moves the joints (one more
+        # step after the tolerance is met, so q itself is accurate, and for
+        # redundant problems the null-space pull has settled)
+        settled = np.zeros(idx.size, dtype=bool)
+        settled[ok] = moved <= step_tol
+        done = (pose_ok_i & settled) | (lam[idx] > _LAM_MAX)
+        active[idx[done]] = False
+
+    s_final = cfg.sign(J, Jw, all_idx)
+    branch_kept = (sign0 == 0) | (s_final == 0) | (s_final == sign0)
+    within = robot.within_limits(q) if n else np.zeros(0, dtype=bool)
+    converged = (pos <= tol_pos_m) & (rot <= tol_rot_rad) & within & branch_kept & np.isfinite(q).all(axis=1)
+    return IKResult(
+        q=q,
+        converged=converged,
+        iterations=iters,
+        pos_err=pos,
+        rot_err=rot,
+        branch_kept=branch_kept,
+    )
