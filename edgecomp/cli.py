@@ -24,6 +24,7 @@ COMMANDS = {
     "robots": ("edgecomp.commands.robots", "list the built-in robot models, or show one"),
     "simulate": ("edgecomp.commands.simulate", "measurements from the built-in simulated robot"),
     "identify": ("edgecomp.commands.identify", "identify the robot's geometry (DH, base, tool) from tracker data"),
+    "demo": ("edgecomp.commands.demo", "the whole story on the built-in simulated robot (no hardware)"),
 }
 
 EPILOG = """\

@@ -46,7 +46,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .errors import InputError
-from .kinematics import frames, jacobian
+from .kinematics import jacobian, tool_pose_and_jacobian
 from .robot import RobotModel
 from .transforms import rotvec_from_matrix
 
@@ -56,6 +56,8 @@ _LAM_MIN = 1e-12
 _DOWN = 0.01
 _LAM_MAX = 1e8
 _SING_TOL = 1e-10
+_STALL_EVERY = 10
+_STALL_REL = 1e-3
 _ORTHO_TOL = 1e-6
 
 
@@ -102,7 +104,7 @@ def _check_target(target, position_only: bool) -> np.ndarray:
             t = t[None]
         if t.ndim != 3 or t.shape[1:] != (4, 4):
             raise InputError(f"target must have shape (n, 4, 4) (tool poses, world frame), got {t.shape}")
-    bad = ~np.isfinite(t.reshape(t.shape[0], -1)).all(axis=1)
+    bad = ~np.isfinite(t).reshape(t.shape[0], -1).all(axis=1) if t.size else np.zeros(0, dtype=bool)
     if bad.any():
         raise InputError(f"target[{int(np.flatnonzero(bad)[0])}]: not finite")
     if not position_only and t.shape[0]:
@@ -151,30 +153,35 @@ def _det_sign(M: np.ndarray) -> np.ndarray:
 class _Config:
     """Which determinant defines the branch (see the module docstring)."""
 
-    def __init__(self, dof: int, rows: int, J_seed: np.ndarray):
-        self.keep = None
+    def __init__(self, dof: int, rows: int):
         if dof == 6:
             self.mode = "full"
         elif dof == 7:
             self.mode = "minor"
-            cols = np.arange(7)
-            ratios = []
-            for k in range(7):
-                M = J_seed[:, :, cols != k]
-                det = np.abs(np.linalg.det(M))
-                ratios.append(det / np.maximum(np.prod(np.linalg.norm(M, axis=1), axis=1), 1e-300))
-            drop = np.argmax(np.stack(ratios, axis=1), axis=1)
-            self.keep = np.array([np.delete(cols, k) for k in range(7)])[drop]  # (n, 6)
+            self._minors = np.array([np.delete(np.arange(7), k) for k in range(7)])  # (7, 6)
         elif dof == rows:
             self.mode = "task"
         else:
             self.mode = None
 
-    def sign(self, J_full: np.ndarray, J_task: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    def choose(self, J_full: np.ndarray):
+        """Per row, the columns of the minor to watch: all but the joint that moves most
+        in the self-motion (the best-conditioned 6x6 minor); ``None`` unless 7 joints."""
+        if self.mode != "minor":
+            return None
+        ratios = []
+        for cols in self._minors:
+            M = J_full[:, :, cols]
+            norms = np.sqrt(np.prod(np.einsum("mij,mij->mj", M, M), axis=1))
+            ratios.append(np.abs(np.linalg.det(M)) / np.maximum(norms, 1e-300))
+        return self._minors[np.argmax(np.stack(ratios, axis=1), axis=1)]
+
+    def sign(self, J_full: np.ndarray, J_task: np.ndarray, keep) -> np.ndarray:
+        """Configuration signs of a working set (``keep``: from :meth:`choose`)."""
         if self.mode == "full":
             return _det_sign(J_full)
         if self.mode == "minor":
-            return _det_sign(np.take_along_axis(J_full, self.keep[idx][:, None, :], axis=2))
+            return _det_sign(np.take_along_axis(J_full, keep[:, None, :], axis=2))
         if self.mode == "task":
             return _det_sign(J_task)
         return np.zeros(J_full.shape[0])
@@ -204,33 +211,31 @@ def config_sign(robot: RobotModel, q) -> np.ndarray:
 # -- the solver -------------------------------------------------------------------
 def _evaluate(robot, q, tgt, position_only, w):
     """Weighted error, task Jacobian, full Jacobian and the unweighted error norms at ``q``."""
-    F = frames(robot, q)
-    J = jacobian(robot, q, F=F)
-    T = F[:, -1] @ robot.T_flange_tool
+    T, J = tool_pose_and_jacobian(robot, q)
     if position_only:
         e = tgt - T[:, :3, 3]
         Jt = J[:, :3]
         rot = np.zeros(q.shape[0])
     else:
-        dp = tgt[:, :3, 3] - T[:, :3, 3]
-        dr = rotvec_from_matrix(tgt[:, :3, :3] @ np.swapaxes(T[:, :3, :3], 1, 2))
-        e = np.concatenate([dp, dr], axis=1)
+        e = np.empty((q.shape[0], 6))
+        e[:, :3] = tgt[:, :3, 3] - T[:, :3, 3]
+        e[:, 3:] = rotvec_from_matrix(tgt[:, :3, :3] @ np.swapaxes(T[:, :3, :3], 1, 2))
         Jt = J
-        rot = np.linalg.norm(dr, axis=1)
-    pos = np.linalg.norm(e[:, :3], axis=1)
-    ew = e * w
-    Jw = Jt * w[:, None]
-    return ew, Jw, J, pos, rot
+        rot = np.sqrt(np.einsum("mi,mi->m", e[:, 3:], e[:, 3:]))
+    pos = np.sqrt(np.einsum("mi,mi->m", e[:, :3], e[:, :3]))
+    return e * w, Jt * w[:, None], J, pos, rot
 
 
 def _step(Jw, ew, c, lam, beta):
     """Damped step ``beta c + J^T (J J^T + lam I)^-1 (e - beta J c)``, batched."""
     r = Jw.shape[1]
-    A = Jw @ np.swapaxes(Jw, 1, 2)
+    JT = np.swapaxes(Jw, 1, 2)
+    A = Jw @ JT
     A[:, np.arange(r), np.arange(r)] += lam[:, None]
-    rhs = ew - beta[:, None] * np.einsum("mij,mj->mi", Jw, c)
-    y = np.linalg.solve(A, rhs[..., None])[..., 0]
-    return beta[:, None] * c + np.einsum("mij,mi->mj", Jw, y)
+    bc = beta[:, None] * c
+    rhs = ew - (Jw @ bc[..., None])[..., 0]
+    y = np.linalg.solve(A, rhs[..., None])
+    return bc + (JT @ y)[..., 0]
 
 
 def ik(
@@ -299,72 +304,104 @@ def ik(
 
     lo, hi = robot.limits[:, 0], robot.limits[:, 1]
     q = np.clip(seed, lo, hi)
-    q_ref = q.copy()
     step_tol = max(tol_pos_m, tol_rot_rad)
 
     ew, Jw, J, pos, rot = _evaluate(robot, q, tgt, position_only, w)
-    cfg = _Config(dof, rows, J)
-    all_idx = np.arange(n)
-    sign0 = cfg.sign(J, Jw, all_idx)
-    ref = sign0.copy()
-    merit = np.einsum("mi,mi->m", ew, ew)
-    lam = np.full(n, float(damping))
-    iters = np.zeros(n, dtype=np.int64)
-    pose_ok = (pos <= tol_pos_m) & (rot <= tol_rot_rad)
-    active = ~pose_ok  # at the seed the pull toward it is zero: a solved seed is done
+    cfg = _Config(dof, rows)
+    keep = cfg.choose(J)
+    sign0 = cfg.sign(J, Jw, keep)
+    # results, filled in as targets finish
+    Q, POS, ROT, SIGN = q.copy(), pos.copy(), rot.copy(), sign0.copy()
+    ITERS = np.zeros(n, dtype=np.int64)
 
-    for _ in range(max_iter):
-        idx = np.flatnonzero(active)
-        if idx.size == 0:
+    # the working set: unfinished targets only, compacted when some finish
+    widx = np.flatnonzero((pos > tol_pos_m) | (rot > tol_rot_rad))  # a solved seed is done
+    sub = widx.size < n
+    q_ref = q[widx] if sub else q.copy()
+    q, tgt_w = (q[widx], tgt[widx]) if sub else (q, tgt)
+    ew, Jw, J, pos, rot = (a[widx] for a in (ew, Jw, J, pos, rot)) if sub else (ew, Jw, J, pos, rot)
+    ref = sign0[widx]  # the branch to keep (0: not yet known, the seed is singular)
+    s_cur = ref.copy()
+    keep = keep[widx] if keep is not None else None
+    merit = np.einsum("mi,mi->m", ew, ew)
+    lam = np.full(widx.size, float(damping))
+    checkpoint = merit.copy()  # for the stall test every _STALL_EVERY iterations
+
+    for it in range(1, max_iter + 1):
+        if widx.size == 0:
             break
-        qi, Ji, ei, lami = q[idx], Jw[idx], ew[idx], lam[idx]
-        beta = damping / (damping + lami)
-        c = q_ref[idx] - qi
-        d = _step(Ji, ei, c, lami, beta)
+        beta = damping / (damping + lam)
+        c = q_ref - q
+        d = _step(Jw, ew, c, lam, beta)
         # joints at a limit whose step points outward: freeze them and redo the step
-        blocked = ((qi <= lo) & (d < 0)) | ((qi >= hi) & (d > 0))
-        rb = np.flatnonzero(blocked.any(axis=1))
-        if rb.size:
+        at_lo, at_hi = q <= lo, q >= hi
+        if at_lo.any() or at_hi.any():
+            blocked = (at_lo & (d < 0)) | (at_hi & (d > 0))
+            rb = np.flatnonzero(blocked.any(axis=1))
+        else:
+            rb = ()
+        if len(rb):
             free = ~blocked[rb]
-            d[rb] = _step(Ji[rb] * free[:, None, :], ei[rb], c[rb] * free, lami[rb], beta[rb]) * free
+            d[rb] = _step(Jw[rb] * free[:, None, :], ew[rb], c[rb] * free, lam[rb], beta[rb]) * free
         big = np.abs(d).max(axis=1)
         d *= np.minimum(1.0, max_step_rad / np.where(big > 0, big, 1.0))[:, None]
-        q_new = np.clip(qi + d, lo, hi)
+        q_new = np.clip(q + d, lo, hi)
 
-        ew_n, Jw_n, J_n, pos_n, rot_n = _evaluate(robot, q_new, tgt[idx], position_only, w)
+        ew_n, Jw_n, J_n, pos_n, rot_n = _evaluate(robot, q_new, tgt_w, position_only, w)
         merit_n = np.einsum("mi,mi->m", ew_n, ew_n)
-        s_n = cfg.sign(J_n, Jw_n, idx)
-        ref_i = ref[idx]
-        branch_ok = (ref_i == 0) | (s_n == 0) | (s_n == ref_i)
-        small_n = (pos_n <= 0.25 * tol_pos_m) & (rot_n <= 0.25 * tol_rot_rad)
-        ok = branch_ok & ((merit_n < merit[idx]) | small_n) & np.isfinite(merit_n)
+        s_n = cfg.sign(J_n, Jw_n, keep)
+        if keep is not None and (ref == 0).any():
+            # a singular seed: the minor to watch is chosen where the arm first leaves the singularity
+            u = np.flatnonzero((ref == 0) & (s_n != 0))
+            if u.size:
+                keep = keep.copy()
+                keep[u] = cfg.choose(J_n[u])
+                s_n[u] = cfg.sign(J_n[u], None, keep[u])
+        branch_ok = (ref == 0) | (s_n == 0) | (s_n == ref)
+        tiny = (pos_n <= 0.25 * tol_pos_m) & (rot_n <= 0.25 * tol_rot_rad)
+        ok = branch_ok & ((merit_n < merit) | tiny) & np.isfinite(merit_n)
 
-        acc = idx[ok]
-        moved = np.abs(q_new[ok] - qi[ok]).max(axis=1)
-        q[acc], ew[acc], Jw[acc], J[acc] = q_new[ok], ew_n[ok], Jw_n[ok], J_n[ok]
-        pos[acc], rot[acc], merit[acc] = pos_n[ok], rot_n[ok], merit_n[ok]
-        ref[acc] = np.where(ref[acc] == 0, s_n[ok], ref[acc])
-        lam[idx] = np.where(ok, np.maximum(lami * _DOWN, _LAM_MIN), lami * 10.0)
-        iters[idx] += 1
-
-        pose_ok_i = (pos[idx] <= tol_pos_m) & (rot[idx] <= tol_rot_rad)
-        # polish: stop once a step no longer moves the joints (one more
+        # polish: a target is done once a step no longer moves the joints (one
         # step after the tolerance is met, so q itself is accurate, and for
-        # redundant problems the null-space pull has settled)
-        settled = np.zeros(idx.size, dtype=bool)
-        settled[ok] = moved <= step_tol
-        done = (pose_ok_i & settled) | (lam[idx] > _LAM_MAX)
-        active[idx[done]] = False
+        # redundant problems the pull toward the seed has settled)
+        moved = np.where(ok, np.abs(q_new - q).max(axis=1), np.inf)
+        if ok.all():
+            q, ew, Jw, J, pos, rot, merit, s_cur = q_new, ew_n, Jw_n, J_n, pos_n, rot_n, merit_n, s_n
+            ref = np.where(ref == 0, s_n, ref)
+            lam = np.maximum(lam * _DOWN, _LAM_MIN)
+        elif not ok.any():
+            lam = lam * 10.0
+        else:
+            o1, o2 = ok[:, None], ok[:, None, None]
+            q = np.where(o1, q_new, q)
+            ew = np.where(o1, ew_n, ew)
+            Jw = np.where(o2, Jw_n, Jw)
+            J = np.where(o2, J_n, J)
+            pos = np.where(ok, pos_n, pos)
+            rot = np.where(ok, rot_n, rot)
+            merit = np.where(ok, merit_n, merit)
+            s_cur = np.where(ok, s_n, s_cur)
+            ref = np.where(ok & (ref == 0), s_n, ref)
+            lam = np.where(ok, np.maximum(lam * _DOWN, _LAM_MIN), lam * 10.0)
 
-    s_final = cfg.sign(J, Jw, all_idx)
-    branch_kept = (sign0 == 0) | (s_final == 0) | (s_final == sign0)
-    within = robot.within_limits(q) if n else np.zeros(0, dtype=bool)
-    converged = (pos <= tol_pos_m) & (rot <= tol_rot_rad) & within & branch_kept & np.isfinite(q).all(axis=1)
-    return IKResult(
-        q=q,
-        converged=converged,
-        iterations=iters,
-        pos_err=pos,
-        rot_err=rot,
-        branch_kept=branch_kept,
-    )
+        done = ((pos <= tol_pos_m) & (rot <= tol_rot_rad) & (moved <= step_tol)) | (lam > _LAM_MAX)
+        if it % _STALL_EVERY == 0:
+            # no real progress for a while: a local minimum (unreachable target,
+            # or one blocked by a limit or the branch)
+            done |= merit > (1.0 - _STALL_REL) * checkpoint
+            checkpoint = merit
+        if it == max_iter:
+            done[:] = True
+        if done.any():
+            g = widx[done]
+            Q[g], POS[g], ROT[g], SIGN[g], ITERS[g] = q[done], pos[done], rot[done], s_cur[done], it
+            k = ~done
+            widx, q, q_ref, tgt_w = widx[k], q[k], q_ref[k], tgt_w[k]
+            ew, Jw, J, pos, rot, merit = ew[k], Jw[k], J[k], pos[k], rot[k], merit[k]
+            ref, s_cur, lam, checkpoint = ref[k], s_cur[k], lam[k], checkpoint[k]
+            keep = keep[k] if keep is not None else None
+
+    branch_kept = (sign0 == 0) | (SIGN == 0) | (SIGN == sign0)
+    within = robot.within_limits(Q) if n else np.zeros(0, dtype=bool)
+    converged = (POS <= tol_pos_m) & (ROT <= tol_rot_rad) & within & branch_kept & np.isfinite(Q).all(axis=1)
+    return IKResult(q=Q, converged=converged, iterations=ITERS, pos_err=POS, rot_err=ROT, branch_kept=branch_kept)

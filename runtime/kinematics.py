@@ -32,6 +32,7 @@ __all__ = [
     "fk_point",
     "jacobian",
     "identification_jacobian",
+    "tool_pose_and_jacobian",
     "check_q",
 ]
 
@@ -166,6 +167,31 @@ def jacobian(robot: RobotModel, q, *, F=None) -> np.ndarray:
     J[:, :3] = (_cross(z, p[:, None, :] - oz) * s).transpose(0, 2, 1)
     J[:, 3:] = (z * s).transpose(0, 2, 1)
     return J
+
+
+def tool_pose_and_jacobian(robot: RobotModel, q) -> tuple[np.ndarray, np.ndarray]:
+    """Tool poses and geometric Jacobians in one pass (the inner loop of IK).
+
+    Returns
+    -------
+    T_world_tool : ndarray, shape (n, 4, 4)
+    J : ndarray, shape (n, 6, dof)
+        As :func:`jacobian`.
+    """
+    L = _links(robot, check_q(robot, q))
+    dof, n = L.shape[:2]
+    F = np.empty((dof + 1, n, 4, 4))
+    F[0] = robot.T_world_base
+    for i in range(dof):
+        np.matmul(F[i], L[i], out=F[i + 1])
+    T = F[dof] @ robot.T_flange_tool
+    Fz = F[1:] if robot.convention == "mdh" else F[:-1]  # frames holding the joint axes
+    z = Fz[..., :3, 2] * robot.sign[:, None, None]  # (dof, n, 3)
+    r = T[:, :3, 3] - Fz[..., :3, 3]
+    J = np.empty((n, 6, dof))
+    J[:, :3] = _cross(z, r).transpose(1, 2, 0)
+    J[:, 3:] = z.transpose(1, 2, 0)
+    return T, J
 
 
 def identification_jacobian(robot: RobotModel, q, *, F=None) -> np.ndarray:

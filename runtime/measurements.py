@@ -34,9 +34,12 @@ File format (CONTRACT, "Tracker export")
   own name; a file column whose name is the *target* of a map entry is
   ignored (with a warning), so there is one source for every column.
 
-Every problem is reported by one :class:`DataFormatError` (the first one met)
-naming the file, the line and the column, e.g.
-``data.csv:17: column 'q3': 'abc' is not a number``.
+Every problem is reported by one :class:`DataFormatError` naming the file,
+the line and the column, e.g. ``data.csv:17: column 'q3': 'abc' is not a
+number``; reading stops at the first. The order: encoding, then the header
+(names, joint columns, kind, columns map), then the rows in file order (field
+count, then each value), then checks between rows (duplicated rows, degenerate
+SMR triples).
 """
 
 from __future__ import annotations
@@ -302,7 +305,6 @@ _POINT = ("x", "y", "z")
 _EULER = ("rx", "ry", "rz")
 _SMR = tuple(f"p{i}{c}" for i in (1, 2, 3) for c in "xyz")
 _DIST = ("L",)
-_OPTIONAL = ("sigma_mm", "temp_c", "t_s", "id")
 _MEASURED = {"point": _POINT, "pose": _POINT + _EULER, "smr3": _SMR, "distance": _DIST}
 _LENGTH_COLS = frozenset(_POINT + _SMR + _DIST + ("sigma_mm",))
 _ANGLE_COLS = frozenset(_EULER)
@@ -353,6 +355,7 @@ class _Table:
     rows: list  # of list[str], stripped field texts
     lines: list  # of int, the physical line of each row
     ignored: list  # of (field, reason) for columns the map shadows
+    sep: str
 
     def by_name(self) -> dict:
         return {f.name: f for f in self.fields if f.name is not None}
@@ -472,12 +475,7 @@ def _load_table(path, *, sep: str, decimal: str, columns) -> _Table:
         if header is None:
             header, header_line = fields, lineno
             continue
-        if len(fields) != len(header):
-            raise DataFormatError(
-                f"{where}: {len(fields)} field(s), but the header (line {header_line}) has {len(header)}"
-                + (f"; is the separator {sep!r} right?" if len(fields) == 1 or len(header) == 1 else "")
-            )
-        rows.append(fields)
+        rows.append(fields)  # the number of fields is checked by _parse_numbers, in file order
         lines.append(lineno)
     if header is None:
         raise DataFormatError(f"{source}: empty file: no header row" + (" (only comments)" if text.strip() else ""))
@@ -519,17 +517,26 @@ def _load_table(path, *, sep: str, decimal: str, columns) -> _Table:
             fields.append(_Field(i, name, name if _column_kind(name) else None, None))
     if not rows:
         raise DataFormatError(f"{source}:{header_line}: header only, no data rows")
-    return _Table(source, header_line, fields, rows, lines, ignored)
+    return _Table(source, header_line, fields, rows, lines, ignored, sep)
 
 
-def _parse_numbers(table: _Table, fields: list, decimal: str) -> np.ndarray:
+def _parse_numbers(table: _Table, fields: list, decimal: str, *, positive=()) -> np.ndarray:
     """Numbers of ``fields`` for every row, shape (n, len(fields)), in SI units.
 
-    Row by row, so that the first bad value of the file is the one reported.
+    Row by row, so that the first bad line of the file is the one reported:
+    its number of fields, then each value (finite; > 0 for the columns
+    named in ``positive``). Must run before any other use of ``table.rows``.
     """
     out = np.empty((len(table.rows), len(fields)))
     idx = [f.index for f in fields]
+    pos = {c for c, f in enumerate(fields) if f.name in positive}
+    nf = len(table.fields)
     for r, (row, line) in enumerate(zip(table.rows, table.lines)):
+        if len(row) != nf:
+            hint = f"; is the separator {table.sep!r} right?" if 1 in (len(row), nf) else ""
+            raise table.error(
+                line, f"{len(row)} field(s), but the header (line {table.header_line}) has {nf}{hint}"
+            )
         for c, i in enumerate(idx):
             s = row[i]
             t = s
@@ -538,6 +545,8 @@ def _parse_numbers(table: _Table, fields: list, decimal: str) -> np.ndarray:
             if _NUMBER_RE.match(t):
                 v = float(t)
                 if math.isfinite(v):
+                    if c in pos and not v > 0:
+                        raise table.error(line, f"column {fields[c].label()}: must be > 0, got {s!r}")
                     out[r, c] = v
                     continue
                 problem = f"{s!r} is not a finite number (too large)"
@@ -636,12 +645,6 @@ def _measured_kind(table: _Table) -> str:
     return kind
 
 
-def _ro(a):
-    if a is not None:
-        a.setflags(write=False)
-    return a
-
-
 # ---------------------------------------------------------------------------
 # Public readers and writers
 # ---------------------------------------------------------------------------
@@ -707,7 +710,7 @@ def read_measurements(
     unused = [f for f in table.fields if id(f) not in used and not any(f is g for g, _ in table.ignored)]
     _warn_ignored(table, unused, warn, "not a column of the tracker format")
 
-    vals = _parse_numbers(table, jf + mf + list(of.values()), decimal)
+    vals = _parse_numbers(table, jf + mf + list(of.values()), decimal, positive=("sigma_mm",))
     nq, nm = len(jf), len(mf)
     q = vals[:, :nq]
     meas = vals[:, nq : nq + nm]
@@ -715,13 +718,7 @@ def read_measurements(
     lines = np.asarray(table.lines, dtype=np.int64)
 
     sigma = opt.get("sigma_mm")
-    if sigma is not None:
-        bad = np.flatnonzero(~(sigma > 0))
-        if bad.size:
-            r = bad[0]
-            f = of["sigma_mm"]
-            raise table.error(lines[r], f"column {f.label()}: must be > 0, got {table.rows[r][f.index]!r}")
-    else:
+    if sigma is None:
         sigma = np.full(len(lines), float(default_sigma_m))
 
     # The same joints and the same measurement twice: a copy-paste error.
@@ -761,16 +758,16 @@ def read_measurements(
         ids = tuple(row[i] for row in table.rows)
     return Measurements(
         kind=kind,
-        q=_ro(q.copy()),
-        p=_ro(p),
-        R=_ro(R),
-        L=_ro(L),
-        smr=_ro(smr),
-        sigma=_ro(np.ascontiguousarray(sigma)),
-        temp_c=_ro(opt["temp_c"].copy()) if "temp_c" in opt else None,
-        t_s=_ro(opt["t_s"].copy()) if "t_s" in opt else None,
+        q=q.copy(),
+        p=p,
+        R=R,
+        L=L,
+        smr=smr,
+        sigma=np.array(sigma),
+        temp_c=opt["temp_c"].copy() if "temp_c" in opt else None,
+        t_s=opt["t_s"].copy() if "t_s" in opt else None,
         ids=ids,
-        lines=_ro(lines),
+        lines=lines,
         source=table.source,
     )
 
@@ -778,8 +775,10 @@ def read_measurements(
 def read_joints(path, *, dof: int, columns=None, sep: str = ",", decimal: str = ".", warn=None):
     """Read a joint-only file (J.csv of ``edgecomp compensate`` / ``predict``).
 
-    Same parser and rules as :func:`read_measurements`; only ``q1..q<dof>``
-    [deg] are required and read as numbers.
+    Same parser and rules as :func:`read_measurements` (and the same
+    ``columns`` map, ``sep``, ``decimal``); only ``q1..q<dof>`` [deg] are
+    required and read as numbers. Repeated rows are allowed (a program may
+    visit a point twice).
 
     Returns
     -------

@@ -118,7 +118,7 @@ def test_parallel_axes_d2_d3_reported_redundant_not_returned(kr300):
 def test_too_few_rows_is_a_clear_error(kr300):
     rng = np.random.default_rng(0)
     q = sample(kr300, rng, 5)
-    with pytest.raises(InputError, match="equations but .* parameters are free"):
+    with pytest.raises(InputError, match="equations for .* candidate parameters"):
         identify(kr300, make_data("point", perturbed(kr300, rng), q, rng))
 
 

@@ -92,18 +92,18 @@ def prepare_problem(
             fixed[n] = "fixed by the user (--fix)"
     cand = [n for n in cand if n not in fixed]
     prob = IdentificationProblem(start, data, cand, anchor=anchor, rot_sigma_rad=rot_sigma_rad)
+    m = len(data) * prob.residuals_per_row
+    if m <= len(cand):
+        need = len(cand) // prob.residuals_per_row + 1
+        raise InputError(
+            f"{data.source}: {len(data)} {data.kind} measurements give {m} equations for {len(cand)} "
+            f"candidate parameters; measure at least {need} configurations (several times more is better)"
+        )
     J = prob.jacobian(prob.x0)
     rank = analyse_rank(J, cand, _order(cand, frame), tol=rank_tol)
     for dr in rank.dropped:
         fixed[dr.name] = f"{dr.reason}: {dr.detail}"
     free = [cand[i] for i in rank.kept]
-    m = len(data) * prob.residuals_per_row
-    if m <= len(free):
-        raise InputError(
-            f"{data.source}: {len(data)} measurements give {m} equations but {len(free)} parameters are free; "
-            f"measure at least {len(free) // prob.residuals_per_row + 1 + len(free) // 4} configurations "
-            "(several times more is better)"
-        )
     prob = IdentificationProblem(start, data, free, anchor=anchor, rot_sigma_rad=prob.rot_sigma_rad)
     return prob, rank, fixed
 

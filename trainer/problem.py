@@ -27,7 +27,7 @@ from runtime.errors import InputError
 from runtime.kinematics import frames, identification_jacobian
 from runtime.measurements import Measurements
 from runtime.robot import RobotModel
-from runtime.transforms import rotvec_from_matrix, skew
+from runtime.transforms import euler_xyz_to_matrix, rotvec_from_matrix, skew
 
 __all__ = ["IdentificationProblem", "candidate_parameters", "ANCHOR_PARAMS"]
 
@@ -224,7 +224,108 @@ class IdentificationProblem:
             return np.abs(r[:, 0]) * self.sigma
         return np.linalg.norm(r[:, :3], axis=1) * self.sigma
 
-    def batch_cost(self, X) -> np.ndarray:
-        """Cost of many candidate parameter vectors, shape (k,) (for population solvers)."""
-        X = np.atleast_2d(X)
-        return np.array([self.cost(x) for x in X])
+    def batch_cost(self, X, *, chunk: int = 64) -> np.ndarray:
+        """Cost of many candidate parameter vectors (for population solvers).
+
+        Vectorised over the candidates as well as the measurements (see
+        :func:`_batch_tool`); equal to ``[self.cost(x) for x in X]``.
+
+        Parameters
+        ----------
+        X : array_like, shape (k, n_free)
+            Candidate free-parameter vectors (units of ``x``: m, rad).
+        chunk : int
+            Candidates evaluated together (bounds the memory to about
+            ``chunk * len(data) * 200`` bytes).
+
+        Returns
+        -------
+        cost : ndarray, shape (k,)
+        """
+        X = np.atleast_2d(np.asarray(X, dtype=np.float64))
+        if X.ndim != 2 or X.shape[1] != self.n_free:
+            raise ValueError(f"X must have shape (k, {self.n_free}), got {X.shape}")
+        out = np.empty(len(X))
+        for s in range(0, len(X), chunk):
+            V = np.repeat(self.v0[None, :], len(X[s : s + chunk]), axis=0)
+            V[:, self.idx] = X[s : s + chunk]
+            r = self._batch_residuals(V)
+            out[s : s + chunk] = 0.5 * np.einsum("km,km->k", r, r)
+        return out
+
+    def _batch_residuals(self, V) -> np.ndarray:
+        """Whitened residuals of full parameter vectors ``V`` (k, n_params + 3), shape (k, m)."""
+        d = self.data
+        nr = self.robot.n_params
+        R_tool, p = _batch_tool(self.robot, V[:, :nr], d.q, want_rotation=d.kind in ("pose", "smr3"))
+        k = len(V)
+        if d.kind == "point":
+            return ((p - d.p) / self.sigma[:, None]).reshape(k, -1)
+        if d.kind == "distance":
+            dist = np.linalg.norm(p - V[:, None, nr:], axis=-1)
+            return (dist - d.L) / self.sigma
+        rp = (p - d.p) / self.sigma[:, None]
+        rr = rotvec_from_matrix(R_tool @ np.swapaxes(d.R, -1, -2)) / self.rot_sigma_rad
+        return np.concatenate([rp, rr], axis=-1).reshape(k, -1)
+
+
+def _batch_tool(robot: RobotModel, V, q, *, want_rotation: bool):
+    """Tool points (and orientations) for many parameter vectors at once.
+
+    A second implementation of the forward kinematics, independent of
+    :mod:`runtime.kinematics`: each link is applied to the columns of the
+    running rotation and its translation (``R RotZ(theta)`` mixes columns
+    0 and 1, ``TransZ(d)`` adds ``d`` times column 2, ...), so no 4x4
+    products are formed. The tests hold it to :meth:`IdentificationProblem.cost`.
+
+    Parameters
+    ----------
+    robot : RobotModel
+        Convention, joint signs and the number of joints (its parameter values are not used).
+    V : ndarray, shape (k, 4 * dof + 12)
+        Robot parameter vectors (order of :func:`runtime.robot.param_names`).
+    q : ndarray, shape (n, dof)
+        Joint angles [rad].
+
+    Returns
+    -------
+    R_tool : ndarray, shape (k, n, 3, 3), or None unless ``want_rotation``
+    p : ndarray, shape (k, n, 3)
+        Tool points in the world frame [m].
+    """
+    dof = robot.dof
+    J = V[:, : 4 * dof].reshape(-1, dof, 4)
+    alpha, a, theta_off, dd = (J[:, :, i] for i in range(4))
+    b0 = 4 * dof
+    Rb = euler_xyz_to_matrix(V[:, b0 + 3 : b0 + 6])  # (k, 3, 3)
+    tb = V[:, b0 : b0 + 3]
+    Rt = euler_xyz_to_matrix(V[:, b0 + 9 : b0 + 12])
+    tt = V[:, b0 + 6 : b0 + 9]
+    n = q.shape[0]
+    k = V.shape[0]
+    shape = (k, n, 3)
+    c0 = np.broadcast_to(Rb[:, None, :, 0], shape)
+    c1 = np.broadcast_to(Rb[:, None, :, 1], shape)
+    c2 = np.broadcast_to(Rb[:, None, :, 2], shape)
+    t = np.broadcast_to(tb[:, None, :], shape)
+    th = robot.sign * q  # (n, dof)
+    mdh = robot.convention == "mdh"
+    for i in range(dof):
+        ang = th[None, :, i] + theta_off[:, None, i]  # (k, n)
+        ct, st = np.cos(ang)[..., None], np.sin(ang)[..., None]
+        ca, sa = np.cos(alpha[:, i])[:, None, None], np.sin(alpha[:, i])[:, None, None]
+        ai, di = a[:, i][:, None, None], dd[:, i][:, None, None]
+        if mdh:  # RotX(alpha) TransX(a) RotZ(theta) TransZ(d)
+            c1, c2 = ca * c1 + sa * c2, ca * c2 - sa * c1
+            t = t + ai * c0
+            c0, c1 = ct * c0 + st * c1, ct * c1 - st * c0
+            t = t + di * c2
+        else:  # RotZ(theta) TransZ(d) TransX(a) RotX(alpha)
+            c0, c1 = ct * c0 + st * c1, ct * c1 - st * c0
+            t = t + di * c2 + ai * c0
+            c1, c2 = ca * c1 + sa * c2, ca * c2 - sa * c1
+    p = t + c0 * tt[:, None, 0:1] + c1 * tt[:, None, 1:2] + c2 * tt[:, None, 2:3]
+    if not want_rotation:
+        return None, p
+    Rf = np.stack([c0, c1, c2], axis=-1)  # (k, n, 3, 3), columns
+    return Rf @ Rt[:, None], p
