@@ -12,11 +12,17 @@ Method (Levenberg-Marquardt style damped least squares):
   problems, also pulls the null-space motion back toward the seed, so the
   answer is the solution locally nearest to the seed (``beta = damping /
   (damping + lam)`` fades the pull out while the damping is high);
-- adaptive damping ``lam`` per target: a step is accepted only if it lowers
-  the weighted error (and keeps the branch), then ``lam`` shrinks tenfold;
-  otherwise ``lam`` grows tenfold and the step is retried. A target whose
-  ``lam`` exceeds ``1e8`` has stalled (unreachable, or blocked by a limit or
-  the branch) and stops;
+- adaptive damping ``lam`` per target, starting at ``min(damping, |e|^2)``:
+  a step is accepted only if it lowers the weighted error (and keeps the
+  branch), then ``lam`` shrinks a hundredfold and to at most the new
+  ``|e|^2`` (down to ``1e-12``: Gauss-Newton, quadratic convergence near
+  the solution); otherwise ``lam`` grows tenfold and the step is retried.
+  A target stops when the tolerances are met and ``q`` is settled (the
+  error is far below tolerance, or a further step no longer moves the
+  joints: for redundant problems the pull toward the seed has settled), or
+  when it has stalled: ``lam`` above ``1e8``, or less than 0.1 % progress
+  in 10 iterations (an unreachable target, or one blocked by a limit or
+  the branch);
 - steps are scaled so no joint moves more than ``max_step_rad``; joints at a
   limit whose step points outward are frozen for that step, and the result
   is clipped to ``robot.limits``.
@@ -24,14 +30,17 @@ Method (Levenberg-Marquardt style damped least squares):
 Branch locking. The *configuration sign* is the sign of a determinant that
 changes only where the arm passes a singularity:
 
-- 6 joints (full pose or position-only): ``det`` of the 6x6 geometric
-  Jacobian (its sign is independent of reference point and world frame; it
-  flips at the shoulder, elbow and wrist singularities of a 6R arm);
-- 7 joints: ``det`` of the 6x6 minor without the joint that moves most in
-  the seed's self-motion (the 6R arm obtained by holding that joint);
-- otherwise, when the task Jacobian is square (e.g. 3 joints,
-  position-only): its ``det``; for any other redundant problem there is no
-  discrete branch and only the pull toward the seed applies.
+- 6 joints, full pose *and* position-only: ``det`` of the 6x6 geometric
+  Jacobian (independent of reference point and world frame; it flips at the
+  shoulder, elbow and wrist singularities of a 6R arm, which is what a
+  controller's configuration / status bits describe). Position-only is
+  redundant here (3 equations), so the pull toward the seed applies too;
+- other square problems (e.g. 3 joints, position-only): ``det`` of the task
+  Jacobian;
+- redundant arms (7 joints): there is no discrete branch (generically the
+  singular set does not cut the joint space into pieces); minimum-norm
+  steps and the pull toward the seed return the solution nearest the seed,
+  and ``branch_kept`` is true.
 
 A step that would change the sign is rejected. A configuration within
 ``1e-10`` (Hadamard ratio ``|det| / prod(column norms)``) of a singularity
@@ -141,6 +150,16 @@ def _check_weights(weights, rows: int) -> np.ndarray:
     return w
 
 
+def _check_number(name: str, v, *, positive: bool) -> float:
+    try:
+        x = float(v)
+    except (TypeError, ValueError):
+        x = float("nan")
+    if not np.isfinite(x) or (x <= 0 if positive else x < 0):
+        raise InputError(f"{name} must be a finite number {'>' if positive else '>='} 0, got {v!r}")
+    return x
+
+
 # -- configuration sign ----------------------------------------------------------
 def _det_sign(M: np.ndarray) -> np.ndarray:
     """Sign of ``det M`` (``(m, k, k)``), 0 where the Hadamard ratio is below the singular tolerance."""
@@ -154,34 +173,11 @@ class _Config:
     """Which determinant defines the branch (see the module docstring)."""
 
     def __init__(self, dof: int, rows: int):
-        if dof == 6:
-            self.mode = "full"
-        elif dof == 7:
-            self.mode = "minor"
-            self._minors = np.array([np.delete(np.arange(7), k) for k in range(7)])  # (7, 6)
-        elif dof == rows:
-            self.mode = "task"
-        else:
-            self.mode = None
+        self.mode = "full" if dof == 6 else "task" if dof == rows else None
 
-    def choose(self, J_full: np.ndarray):
-        """Per row, the columns of the minor to watch: all but the joint that moves most
-        in the self-motion (the best-conditioned 6x6 minor); ``None`` unless 7 joints."""
-        if self.mode != "minor":
-            return None
-        ratios = []
-        for cols in self._minors:
-            M = J_full[:, :, cols]
-            norms = np.sqrt(np.prod(np.einsum("mij,mij->mj", M, M), axis=1))
-            ratios.append(np.abs(np.linalg.det(M)) / np.maximum(norms, 1e-300))
-        return self._minors[np.argmax(np.stack(ratios, axis=1), axis=1)]
-
-    def sign(self, J_full: np.ndarray, J_task: np.ndarray, keep) -> np.ndarray:
-        """Configuration signs of a working set (``keep``: from :meth:`choose`)."""
+    def sign(self, J_full: np.ndarray, J_task: np.ndarray) -> np.ndarray:
         if self.mode == "full":
             return _det_sign(J_full)
-        if self.mode == "minor":
-            return _det_sign(np.take_along_axis(J_full, keep[:, None, :], axis=2))
         if self.mode == "task":
             return _det_sign(J_task)
         return np.zeros(J_full.shape[0])
@@ -268,7 +264,8 @@ def ik(
     max_iter : int
         Iteration limit (accepted and rejected steps count).
     damping : float
-        Initial damping ``lam`` [m^2 in weighted units], adapted per target.
+        Largest initial damping ``lam`` [m^2 in weighted units]; adapted per
+        target (a target close to its seed starts lower).
     max_step_rad : float
         Largest change of any joint in one step [rad].
     weights : array_like, shape (6,) or (3,), optional
@@ -292,24 +289,22 @@ def ik(
     n, dof = tgt.shape[0], robot.dof
     seed = _check_seed(robot, q_seed, n)
     w = _check_weights(weights, rows)
-    for name, v in (("tol_pos_m", tol_pos_m), ("tol_rot_rad", tol_rot_rad)):
-        if not (np.isfinite(v) and v >= 0):
-            raise InputError(f"{name} must be a finite number >= 0, got {v!r}")
-    for name, v in (("damping", damping), ("max_step_rad", max_step_rad)):
-        if not (np.isfinite(v) and v > 0):
-            raise InputError(f"{name} must be a finite number > 0, got {v!r}")
-    if isinstance(max_iter, bool) or int(max_iter) != max_iter or max_iter < 0:
+    tol_pos_m = _check_number("tol_pos_m", tol_pos_m, positive=False)
+    tol_rot_rad = _check_number("tol_rot_rad", tol_rot_rad, positive=False)
+    damping = _check_number("damping", damping, positive=True)
+    max_step_rad = _check_number("max_step_rad", max_step_rad, positive=True)
+    if isinstance(max_iter, bool) or not isinstance(max_iter, (int, np.integer)) or max_iter < 0:
         raise InputError(f"max_iter must be an integer >= 0, got {max_iter!r}")
     max_iter = int(max_iter)
 
     lo, hi = robot.limits[:, 0], robot.limits[:, 1]
     q = np.clip(seed, lo, hi)
     step_tol = max(tol_pos_m, tol_rot_rad)
+    redundant = rows < dof
 
     ew, Jw, J, pos, rot = _evaluate(robot, q, tgt, position_only, w)
     cfg = _Config(dof, rows)
-    keep = cfg.choose(J)
-    sign0 = cfg.sign(J, Jw, keep)
+    sign0 = cfg.sign(J, Jw)
     # results, filled in as targets finish
     Q, POS, ROT, SIGN = q.copy(), pos.copy(), rot.copy(), sign0.copy()
     ITERS = np.zeros(n, dtype=np.int64)
@@ -322,9 +317,10 @@ def ik(
     ew, Jw, J, pos, rot = (a[widx] for a in (ew, Jw, J, pos, rot)) if sub else (ew, Jw, J, pos, rot)
     ref = sign0[widx]  # the branch to keep (0: not yet known, the seed is singular)
     s_cur = ref.copy()
-    keep = keep[widx] if keep is not None else None
     merit = np.einsum("mi,mi->m", ew, ew)
-    lam = np.full(widx.size, float(damping))
+    # damping: at most `damping`, and no more than the squared error, so a
+    # target already close to its seed starts (and ends) as Gauss-Newton
+    lam = np.maximum(np.minimum(damping, merit), _LAM_MIN)
     checkpoint = merit.copy()  # for the stall test every _STALL_EVERY iterations
 
     for it in range(1, max_iter + 1):
@@ -349,14 +345,7 @@ def ik(
 
         ew_n, Jw_n, J_n, pos_n, rot_n = _evaluate(robot, q_new, tgt_w, position_only, w)
         merit_n = np.einsum("mi,mi->m", ew_n, ew_n)
-        s_n = cfg.sign(J_n, Jw_n, keep)
-        if keep is not None and (ref == 0).any():
-            # a singular seed: the minor to watch is chosen where the arm first leaves the singularity
-            u = np.flatnonzero((ref == 0) & (s_n != 0))
-            if u.size:
-                keep = keep.copy()
-                keep[u] = cfg.choose(J_n[u])
-                s_n[u] = cfg.sign(J_n[u], None, keep[u])
+        s_n = cfg.sign(J_n, Jw_n)
         branch_ok = (ref == 0) | (s_n == 0) | (s_n == ref)
         tiny = (pos_n <= 0.25 * tol_pos_m) & (rot_n <= 0.25 * tol_rot_rad)
         ok = branch_ok & ((merit_n < merit) | tiny) & np.isfinite(merit_n)
@@ -368,7 +357,7 @@ def ik(
         if ok.all():
             q, ew, Jw, J, pos, rot, merit, s_cur = q_new, ew_n, Jw_n, J_n, pos_n, rot_n, merit_n, s_n
             ref = np.where(ref == 0, s_n, ref)
-            lam = np.maximum(lam * _DOWN, _LAM_MIN)
+            lam = np.maximum(np.minimum(lam * _DOWN, merit), _LAM_MIN)
         elif not ok.any():
             lam = lam * 10.0
         else:
@@ -382,9 +371,13 @@ def ik(
             merit = np.where(ok, merit_n, merit)
             s_cur = np.where(ok, s_n, s_cur)
             ref = np.where(ok & (ref == 0), s_n, ref)
-            lam = np.where(ok, np.maximum(lam * _DOWN, _LAM_MIN), lam * 10.0)
+            lam = np.where(ok, np.maximum(np.minimum(lam * _DOWN, merit), _LAM_MIN), lam * 10.0)
 
-        done = ((pos <= tol_pos_m) & (rot <= tol_rot_rad) & (moved <= step_tol)) | (lam > _LAM_MAX)
+        settled = moved <= step_tol
+        if not redundant:
+            # far below tolerance already: q is as accurate as the pose, no polish step needed
+            settled |= (pos <= 1e-3 * tol_pos_m) & (rot <= 1e-3 * tol_rot_rad)
+        done = ((pos <= tol_pos_m) & (rot <= tol_rot_rad) & settled) | (lam > _LAM_MAX)
         if it % _STALL_EVERY == 0:
             # no real progress for a while: a local minimum (unreachable target,
             # or one blocked by a limit or the branch)
@@ -399,7 +392,6 @@ def ik(
             widx, q, q_ref, tgt_w = widx[k], q[k], q_ref[k], tgt_w[k]
             ew, Jw, J, pos, rot, merit = ew[k], Jw[k], J[k], pos[k], rot[k], merit[k]
             ref, s_cur, lam, checkpoint = ref[k], s_cur[k], lam[k], checkpoint[k]
-            keep = keep[k] if keep is not None else None
 
     branch_kept = (sign0 == 0) | (SIGN == 0) | (SIGN == sign0)
     within = robot.within_limits(Q) if n else np.zeros(0, dtype=bool)

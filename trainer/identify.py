@@ -6,6 +6,10 @@ closed form, drops what the data cannot identify (see
 :mod:`trainer.identifiability`), solves the weighted least-squares problem
 with scipy's ``least_squares`` (MINPACK LM, or TRF with a robust loss),
 flags outliers, and returns a :class:`~trainer.calibration.Calibration`.
+
+With ``solver="de" | "pso" | "sga" | "rlsga"`` a global search over a box
+around the starting model (:mod:`trainer.solvers`) replaces the first
+LM solve; ``refine=True`` polishes its best point with LM.
 """
 
 from __future__ import annotations
@@ -26,6 +30,7 @@ from .calibration import Calibration, ParameterEstimate, error_stats
 from .identifiability import analyse_rank
 from .problem import ANCHOR_PARAMS, IdentificationProblem, candidate_parameters
 from .registration import fit_anchor, fit_rigid_transform
+from .solvers import SOLVERS, default_bounds, make_solver
 
 __all__ = ["identify", "prepare_problem", "baseline_problem", "holdout_stats", "LOSSES"]
 
@@ -123,21 +128,61 @@ def baseline_problem(robot: RobotModel, data: Measurements, *, frame: str = "bas
     return prob.model(res.x), prob.anchor_at(res.x)
 
 
-def _solve(prob: IdentificationProblem, loss: str, f_scale: float, max_nfev: int | None):
-    method = "lm" if loss == "linear" else "trf"
-    return least_squares(
-        prob.residuals,
-        prob.x0,
-        jac=prob.jacobian,
-        method=method,
-        loss=loss,
-        f_scale=f_scale,
-        x_scale="jac",
-        max_nfev=max_nfev,
-        xtol=1e-12,
-        ftol=1e-12,
-        gtol=1e-12,
-    )
+def _resolve_seed(seed) -> int:
+    """The seed to use and record: the given one, or a fresh one from the OS."""
+    if seed is None:
+        return int(np.random.SeedSequence().generate_state(1)[0])
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise InputError(f"seed must be a non-negative integer, got {seed!r}")
+    return int(seed)
+
+
+def _run_solver(prob, solver, *, refine, bounds_mm, bounds_deg, budget, seed, max_nfev, progress, options):
+    """The first (linear-loss) solve: LM, or a global search (then LM with ``refine``).
+
+    Returns ``(result, info)``: the final stage's :class:`~trainer.solvers.SolverResult`
+    and the record of what ran, for ``fit["solver"]``.
+    """
+    if solver not in SOLVERS:
+        raise InputError(f"unknown solver {solver!r} (choose from {', '.join(SOLVERS)})")
+    if budget is not None and (isinstance(budget, bool) or not isinstance(budget, (int, np.integer)) or budget < 1):
+        raise InputError(f"budget must be a positive integer (cost evaluations), got {budget!r}")
+    lm = make_solver("lm")
+    if solver == "lm":
+        if refine:
+            raise InputError("refine polishes a global solver's result with LM; with solver 'lm' there is nothing to refine")
+        budget = max_nfev if budget is None else int(budget)
+        res = lm.solve(prob, None, budget=budget, progress=progress)
+        return res, {"name": "lm", "refine": False, "seed": None, "budget": budget, "nfev": res.nfev, "wall_s": res.wall_s}
+    seed = _resolve_seed(seed)
+    bounds = default_bounds(prob, bounds_mm=bounds_mm, bounds_deg=bounds_deg)
+    g = make_solver(solver, **(options or {}))
+    budget = g.default_budget if budget is None else int(budget)
+    res = g.solve(prob, bounds, rng=np.random.default_rng(seed), budget=budget, progress=progress)
+    info = {
+        "name": solver,
+        "refine": bool(refine),
+        "seed": seed,
+        "budget": budget,
+        "bounds_mm": float(bounds_mm),
+        "bounds_deg": float(bounds_deg),
+        "options": {k: v for k, v in vars(g).items()},
+        "global": {
+            "cost": res.cost,
+            "nfev": res.nfev,
+            "wall_s": res.wall_s,
+            "within_bounds": bool(bounds.contains(res.x)),
+            "geometric": error_stats(prob.row_errors_m(res.x)),
+        },
+    }
+    nfev, wall = res.nfev, res.wall_s
+    if refine:
+        r = lm.solve(prob, None, x0=res.x, budget=max_nfev)
+        info["refined"] = {"cost": r.cost, "nfev": r.nfev, "wall_s": r.wall_s, "within_bounds": bool(bounds.contains(r.x))}
+        nfev, wall = nfev + r.nfev, wall + r.wall_s
+        res = r
+    info.update(nfev=nfev, wall_s=wall)
+    return res, info
 
 
 def identify(
@@ -151,6 +196,14 @@ def identify(
     rank_tol: float = 1e-6,
     rot_sigma_rad: float | None = None,
     max_nfev: int | None = None,
+    solver: str = "lm",
+    refine: bool = False,
+    bounds_mm: float = 8.0,
+    bounds_deg: float = 8.0,
+    budget: int | None = None,
+    seed: int | None = None,
+    progress=None,
+    solver_options: dict | None = None,
 ) -> Calibration:
     """Identify the geometry of ``robot`` from ``data``.
 
@@ -171,14 +224,37 @@ def identify(
         listed as outliers (and, with a robust loss, down-weighted).
     fix : sequence of str
         Glob patterns of parameters to keep at their nominal values.
+    solver : {"lm", "de", "pso", "sga", "rlsga"}
+        ``lm``: Levenberg–Marquardt from the starting model. The others
+        search the box ``bounds_mm`` / ``bounds_deg`` around it
+        (:func:`trainer.solvers.default_bounds`) with ``budget`` cost
+        evaluations (default: the solver's, 6000) and the random ``seed``
+        (default: a fresh one, recorded in ``fit["solver"]``).
+    refine : bool
+        Polish the global solver's best point with (unbounded) LM.
+    progress : callable, optional
+        ``progress(nfev, best_cost)`` after every solver iteration.
+    solver_options : dict, optional
+        Options of the global solver (e.g. ``{"population": 50}``).
     """
     if loss not in LOSSES:
         raise InputError(f"loss must be one of {LOSSES}, got {loss!r}")
     prob, rank, fixed = prepare_problem(robot, data, frame=frame, fix=fix, rank_tol=rank_tol, rot_sigma_rad=rot_sigma_rad)
-    res = _solve(prob, "linear", 1.0, max_nfev)
+    res, solver_info = _run_solver(
+        prob,
+        solver,
+        refine=refine,
+        bounds_mm=bounds_mm,
+        bounds_deg=bounds_deg,
+        budget=budget,
+        seed=seed,
+        max_nfev=max_nfev,
+        progress=progress,
+        options=solver_options,
+    )
     excluded: list[int] = []
     if loss != "linear":
-        robust_sigma = 1.4826 * float(np.median(np.abs(res.fun))) or 1.0
+        robust_sigma = 1.4826 * float(np.median(np.abs(prob.residuals(res.x)))) or 1.0
         res = least_squares(
             prob.residuals,
             res.x,
@@ -262,6 +338,7 @@ def identify(
             "sigma_scale": float(np.sqrt(s2)),
             "nfev": int(res.nfev),
             "converged": bool(res.success),
+            "solver": solver_info,
             "excluded_lines": excluded,
             "message": str(res.message),
             "nominal": error_stats(start_err),
@@ -285,18 +362,32 @@ def _row_z(prob: IdentificationProblem, x) -> np.ndarray:
 
 
 def _covariance_std(prob: IdentificationProblem, x):
-    """Standard deviations of the free parameters: ``s^2 (J^T J)^-1``, ``s^2`` from the residuals.
+    """Standard deviations of the free parameters.
 
-    ``s`` is the residual spread in units of the stated measurement std, so
-    unmodelled errors widen the reported uncertainty instead of hiding in it.
+    The larger, per parameter, of two estimates:
+
+    - classical ``s^2 (J^T J)^-1`` with ``s^2`` the residual variance in units
+      of the stated measurement std (unmodelled errors widen it);
+    - the sandwich ``A (sum_k g_k g_k^T) A`` with ``A = (J^T J)^-1`` and ``g_k``
+      the gradient contribution of measured configuration ``k`` (its position
+      and orientation residuals together), scaled by ``n / (n - p / rows)``:
+      right when the residuals are not homogeneous (unmodelled, configuration
+      dependent errors on the positions, noise-level ones on orientations).
+
+    Returns ``(std, s2)``.
     """
     r = prob.residuals(x)
     J = prob.jacobian(x)
     m, k = J.shape
     s2 = float(r @ r) / max(m - k, 1)
     _, S, Vt = np.linalg.svd(J, full_matrices=False)
-    cov = (Vt.T / S**2) @ Vt * s2
-    return np.sqrt(np.diag(cov)), s2
+    A = (Vt.T / S**2) @ Vt
+    std_classical = np.sqrt(np.diag(A) * s2)
+    n = len(prob.data)
+    G = (J * r[:, None]).reshape(n, prob.residuals_per_row, k).sum(axis=1)
+    corr = n / max(n - k / prob.residuals_per_row, 1.0)
+    std_sandwich = np.sqrt(np.maximum(np.einsum("ij,jk,ki->i", A, G.T @ G, A), 0.0) * corr)
+    return np.maximum(std_classical, std_sandwich), s2
 
 
 def _calibrated_robot(model: RobotModel, nominal: RobotModel, frame: str) -> RobotModel:

@@ -7,7 +7,7 @@ commanded joints ``q`` and the time ``t_s``; noise is added only when it is
 *measured*. The robot instance (every perturbation below) is fixed by
 ``SimConfig.robot_seed``; the measurement noise and the sampled
 configurations come from the ``rng`` of each call. Pure numpy, vectorised:
-10,000 measurements take a few tens of milliseconds.
+10,000 measurements take ~0.1 s (0.2 s with the workspace sampling).
 
 Model of the TRUE behaviour (defaults of :class:`SimConfig`)
 ------------------------------------------------------------
@@ -24,7 +24,8 @@ For a commanded ``q`` [rad] the robot really reaches
    base ``T_world_base*`` (the registration error of the base frame):
    ``sigma_base_mm`` = 0.3 mm, ``sigma_base_deg`` = 0.02 deg. This gives the
    nominal model a whole-workspace error of 2-5 mm mean on the KR300
-   (3.2 mm for ``robot_seed=0``; the hybrid-GPR paper measured 3.06 mm).
+   (3.6 mm for ``robot_seed=0``, 3.25 mm averaged over seeds 0-9; the
+   hybrid-GPR paper measured 3.06 mm).
 2. **Gravity-dependent joint compliance** ``dq_comp = c * tau(q)``: ``tau``
    is the gravity torque of a point-mass model (the moving mass
    ``moving_mass_kg``, default ``40 kg/m^3 * L^3`` with ``L`` the sum of link
@@ -32,14 +33,16 @@ For a commanded ``q`` [rad] the robot really reaches
    put at each link's midpoint; a payload ``payload_kg``, default 10 % of the
    moving mass, at the tool point; gravity ``9.80665 m/s^2`` along ``-z`` of
    the robot base). The compliances ``c_i`` [rad/(N m)] are set so that each
-   joint deflects ``compliance_max_urad`` = 60 urad under the worst gravity
+   joint deflects ``compliance_max_urad`` = 100 urad under the worst gravity
    load it sees with the default masses (times a per-robot factor
-   U(0.8, 1.2)): a stiffness scaled to the robot's size and payload class,
-   so a KR300 and an IRB 120 both get realistic values (KR300: up to
-   ~0.3 mm at the TCP). A heavier ``payload_kg`` deflects more.
+   U(0.8, 1.2); joints with less than 5 % of the largest load are as stiff
+   as one with 5 %): a stiffness scaled to the robot's size and payload
+   class, so a KR300 and an IRB 120 both get realistic values (TCP
+   deflection at worst: KR300 0.48 mm, IRB 120 0.14 mm). A heavier
+   ``payload_kg`` deflects more.
 3. **Cyclic gear (transmission) errors** per joint,
    ``dq_gear,i = A_i1 sin(q_i + phi_i1) + A_i2 sin(2 q_i + phi_i2) + A_im sin(N_i q_i + phi_im)``:
-   ``A_i1 ~ U(0.25, 1) gear_amp_urad`` (20 urad), ``A_i2 ~ U(0.25, 1) gear_amp_urad / 2``,
+   ``A_i1 ~ U(0.5, 1) gear_amp_urad`` (20 urad), ``A_i2 ~ U(0.5, 1) gear_amp_urad / 2``,
    and a motor-side high-frequency term with the integer ratio
    ``N_i ~ U{80..160}`` and ``A_im ~ U(0.5, 1) motor_amp_urad`` (1 urad).
 4. **Thermal drift**: ``dT(t) = dT_max (1 - exp(-t / thermal_tau_s))``
@@ -65,7 +68,8 @@ Measurement noise (fresh on every measurement, never on TRUE values)
 - Draw-wire length: ``wire_sigma_mm`` = 0.01 mm.
 
 The unmodelled floor (compliance the geometry cannot absorb, gear errors)
-is ~0.16 mm mean over the KR300 workspace; see :func:`estimate_floor` and
+is 0.09 mm mean over the KR300 workspace against the TRUE points, 0.11 mm
+against measured points (noise included); see :func:`estimate_floor` and
 ``docs/simulator.md`` for the table of every built-in robot.
 
 Setup
@@ -488,7 +492,7 @@ class SimulatedRobot:
         self._g_robot = T_reg_robot[:3, :3].T @ np.array([0.0, 0.0, -G_MPS2])
 
         # gear errors
-        self.gear_amp = _ro(np.stack([u_gear[:, 0] * cfg.gear_amp_urad, u_gear[:, 1] * cfg.gear_amp_urad / 2], 1) * 1e-6)
+        self.gear_amp = _ro(u_gear * np.array([cfg.gear_amp_urad, cfg.gear_amp_urad / 2]) * 1e-6)
         self.gear_phase = _ro(ph_gear)
         self.motor_ratio = _ro(ratio)
         self.motor_amp = _ro(u_motor * cfg.motor_amp_urad * 1e-6)
@@ -858,17 +862,20 @@ def fit_geometry(robot: RobotModel, q, T_world_tool, *, iterations: int = 8, rco
     v = model.to_vector()
     rank = 0
     it = 0
+    cost_prev = np.inf
     for it in range(1, iterations + 1):
         F = frames(model, q)
         T = F[:, -1] @ model.T_flange_tool
         r = _pose_residual(T_world_tool, T, w_rot_m)
+        cost = float(np.sum(r**2))
+        if cost_prev - cost <= 1e-9 * cost:  # converged: the last step gained nothing
+            break
+        cost_prev = cost
         J = identification_jacobian(model, q, F=F).copy()
         J[:, 3:] *= w_rot_m
         dv, _, rank, _ = np.linalg.lstsq(J.reshape(-1, J.shape[2]), r.ravel(), rcond=rcond)
         v = v + dv
         model = model.with_vector(v)
-        if np.max(np.abs(dv)) < 1e-12:
-            break
     res = T_world_tool[:, :3, 3] - fk_point(model, q)
     return model, {"rank": int(rank), "iterations": it, "rms_m": float(np.sqrt(np.mean(np.sum(res**2, 1))))}
 

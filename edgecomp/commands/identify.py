@@ -21,6 +21,15 @@ for draw-wire data, the anchor. Weighted Levenberg-Marquardt with an analytic
 Jacobian; parameters the data cannot separate (e.g. d2/d3 of parallel axes)
 are detected, fixed at nominal and reported with the reason.
 
+Global solvers (--solver de|pso|sga|rlsga: differential evolution, particle
+swarm, snow geese, snow geese guided by a policy network) search a box of
++-8 mm / +-8 deg around the starting model (--bounds-mm, --bounds-deg; the
+tracker frame and the anchor around their closed-form registration) with
+--budget cost evaluations (default 6000) and a --seed (recorded in CAL.json;
+the same seed gives the same result). --refine polishes the best point with
+LM; without it a global solver is usually far less precise than LM on a
+well-posed problem (see bench/identification.py).
+
 The data kind (point, pose, smr3, distance) follows from the file's columns
 (see CONTRACT / README). Weights come from the sigma_mm column when present.
 
@@ -29,6 +38,8 @@ Examples:
   edgecomp identify --robot kuka-kr300-r2500 --data tracker.csv --frame tracker \\
       --holdout check.csv --out cal.json
   edgecomp identify --robot abb-irb120 --data wire.csv --robust --out cal.json
+  edgecomp identify --robot abb-irb120 --data wire.csv --solver rlsga --seed 1 \\
+      --budget 20000 --refine --out cal.json
 
 Output: CAL.json (documented in docs/calibration-file.md). With --holdout,
 held-out errors are printed per stage (nominal, geometric) and stored.
@@ -40,7 +51,24 @@ def add_arguments(p) -> None:
     p.add_argument("--data", required=True, metavar="D.csv", help="measurements (tracker export)")
     add_output_options(p, out_help="calibration file CAL.json")
     p.add_argument("--holdout", metavar="H.csv", help="held-out measurements to report errors on (not used for fitting)")
-    p.add_argument("--solver", default="lm", choices=("lm",), help="solver (default lm: Levenberg-Marquardt)")
+    p.add_argument(
+        "--solver",
+        default="lm",
+        choices=("lm", "de", "pso", "sga", "rlsga"),
+        help="solver (default lm: Levenberg-Marquardt; de, pso, sga, rlsga: global searches in the bounds)",
+    )
+    p.add_argument("--refine", action="store_true", help="polish the global solver's best point with LM")
+    p.add_argument("--seed", type=int, default=None, metavar="S", help="random seed of a global solver (default: fresh, recorded)")
+    p.add_argument(
+        "--budget",
+        type=int,
+        default=None,
+        metavar="N",
+        help="cost evaluations a global solver may spend (default 6000 = 100 individuals x 60 generations); "
+        "for lm: maximum function evaluations",
+    )
+    p.add_argument("--bounds-mm", type=float, default=8.0, metavar="MM", help="search box half-width for lengths (default 8 mm)")
+    p.add_argument("--bounds-deg", type=float, default=8.0, metavar="DEG", help="search box half-width for angles (default 8 deg)")
     p.add_argument(
         "--loss",
         default="linear",
@@ -86,16 +114,28 @@ def run(args) -> int:
     data = read_data_arg(args, args.data, robot)
     hold = read_data_arg(args, args.holdout, robot) if args.holdout else None
     loss = "soft_l1" if args.robust else args.loss
-    cal = identify(
-        robot,
-        data,
-        frame=args.frame,
-        loss=loss,
-        outlier_z=args.outlier_z,
-        fix=args.fix,
-        rank_tol=args.rank_tol,
-        rot_sigma_rad=None if args.rot_sigma_deg is None else math.radians(args.rot_sigma_deg),
-    )
+    bar, report = _progress_bar(args)
+    try:
+        cal = identify(
+            robot,
+            data,
+            frame=args.frame,
+            loss=loss,
+            outlier_z=args.outlier_z,
+            fix=args.fix,
+            rank_tol=args.rank_tol,
+            rot_sigma_rad=None if args.rot_sigma_deg is None else math.radians(args.rot_sigma_deg),
+            solver=args.solver,
+            refine=args.refine,
+            bounds_mm=args.bounds_mm,
+            bounds_deg=args.bounds_deg,
+            budget=args.budget,
+            seed=args.seed,
+            progress=report,
+        )
+    finally:
+        if hasattr(bar, "close"):
+            bar.close()
     if hold is not None:
         cal = cal.with_holdout(holdout_stats(cal, hold))
     cal.save(out, force=args.force)
@@ -109,6 +149,14 @@ def run(args) -> int:
                 f"  {p['name']:<10s} {p['nominal']:12.4f} {p['value']:12.4f} {p['delta']:+10.4f} {p['std']:9.4f} {p['unit']}"
             )
     lines.append(f"  condition number of the scaled Jacobian: {cal.condition_number:.3g}")
+    si = cal.fit["solver"]
+    if si["name"] != "lm":
+        g = si["global"]
+        lines.append(
+            f"  solver {si['name']} (seed {si['seed']}, budget {si['budget']}, box +-{si['bounds_mm']:g} mm / "
+            f"+-{si['bounds_deg']:g} deg): {g['nfev']} evaluations in {g['wall_s']:.2f} s, "
+            f"fit rms {g['geometric']['rms_mm']:.4f} mm" + (f"; refined with LM ({si['refined']['nfev']} evaluations)" if si["refine"] else "")
+        )
     lines.append("  not identified:")
     for p in js["parameters"]:
         if p["status"] != "identified":
@@ -127,3 +175,21 @@ def run(args) -> int:
     lines.append(f"wrote {out}")
     emit(args, {"out": str(out), **{k: js[k] for k in ("fit", "identifiability", "outliers", "holdout")}}, "\n".join(lines))
     return 0
+
+
+def _progress_bar(args):
+    """A progress bar over the global solver's evaluation budget (none for LM)."""
+    if args.solver == "lm":
+        return None, None
+    from ._common import progress
+
+    total = args.budget if args.budget is not None else 6000
+    bar = progress(total=total, desc=f"identify ({args.solver})")
+    if not hasattr(bar, "update"):
+        return bar, None
+
+    def report(nfev: int, best_cost: float) -> None:
+        bar.update(min(nfev, total) - bar.n)
+        bar.set_postfix_str(f"cost {best_cost:.4g}", refresh=False)
+
+    return bar, report
