@@ -341,9 +341,9 @@ class DecodedFrame(NamedTuple):
     values: tuple
 
 
-def _to_raw(value_si: float, unit: _Unit, what: str) -> int:
+def _to_raw(value_si: float, unit: _Unit, name: str, index: int) -> int:
     if not math.isfinite(value_si):
-        raise EncodeError(f"{what}: value {value_si!r} is not finite")
+        raise EncodeError(f"{name}[{index}]: value {value_si!r} is not finite")
     if unit == _Unit.DEG:
         raw = round(math.degrees(value_si) / JOINT_SCALE_DEG)
         limit = _JOINT_RAW_LIMIT
@@ -352,7 +352,7 @@ def _to_raw(value_si: float, unit: _Unit, what: str) -> int:
         limit = _POSITION_RAW_LIMIT
     if not -limit <= raw <= limit:
         wire = "+-400 deg" if unit == _Unit.DEG else "+-8000 mm"
-        raise EncodeError(f"{what}: value {value_si!r} (SI) is outside the protocol range {wire}")
+        raise EncodeError(f"{name}[{index}]: value {value_si!r} (SI) is outside the protocol range {wire}")
     return raw
 
 
@@ -406,7 +406,7 @@ def encode_joint_frames(kind: MsgKind, q_rad, *, seq: int, counters) -> tuple[tu
     parts = n_parts(kind, dof)
     cs = _check_counters(counters, parts)
     ids = KIND_IDS[kind]
-    raws = [_to_raw(float(v), _Unit.DEG, f"q_rad[{i}]") for i, v in enumerate(q.tolist())]
+    raws = [_to_raw(v, _Unit.DEG, "q_rad", i) for i, v in enumerate(q.tolist())]
     raws.append(0)  # unused second slot of the last frame for odd dof
     out = []
     for p in range(parts):
@@ -440,12 +440,12 @@ def encode_cartesian_frames(xyz_m, rpy_rad, *, seq: int, counters) -> tuple[tupl
         raise EncodeError(f"xyz_m and rpy_rad: expected shape (3,), got {xyz.shape} and {rpy.shape}")
     cs = _check_counters(counters, 3)
     vals = xyz.tolist() + rpy.tolist()
-    names = ("x", "y", "z", "rx", "ry", "rz")
     out = []
     for p, can_id in enumerate(KIND_IDS[MsgKind.TARGET_CARTESIAN]):
         fdef = FRAMES[can_id]
         raws = tuple(
-            _to_raw(float(vals[2 * p + k]), fdef.units[k], names[2 * p + k]) for k in range(2)
+            _to_raw(vals[2 * p + k], fdef.units[k], "(x, y, z, rx, ry, rz)", 2 * p + k)
+            for k in range(2)
         )
         out.append((can_id, _pack_values(fdef, cs[p], seq, raws)))
     return tuple(out)

@@ -27,8 +27,9 @@ swarm, snow geese, snow geese guided by a policy network) search a box of
 tracker frame and the anchor around their closed-form registration) with
 --budget cost evaluations (default 6000) and a --seed (recorded in CAL.json;
 the same seed gives the same result). --refine polishes the best point with
-LM; without it a global solver is usually far less precise than LM on a
-well-posed problem (see bench/identification.py).
+LM (and keeps LM from the start instead if that reaches a lower cost);
+without it a global solver is far less precise than LM on a well-posed
+problem (see bench/identification.py).
 
 The data kind (point, pose, smr3, distance) follows from the file's columns
 (see CONTRACT / README). Weights come from the sigma_mm column when present.
@@ -148,6 +149,8 @@ def run(args) -> int:
             lines.append(
                 f"  {p['name']:<10s} {p['nominal']:12.4f} {p['value']:12.4f} {p['delta']:+10.4f} {p['std']:9.4f} {p['unit']}"
             )
+    if args.frame == "tracker":
+        lines.append("  (base_* is the identified robot base in the tracker frame, T_tracker_base)")
     lines.append(f"  condition number of the scaled Jacobian: {cal.condition_number:.3g}")
     si = cal.fit["solver"]
     if si["name"] != "lm":
@@ -155,7 +158,7 @@ def run(args) -> int:
         lines.append(
             f"  solver {si['name']} (seed {si['seed']}, budget {si['budget']}, box +-{si['bounds_mm']:g} mm / "
             f"+-{si['bounds_deg']:g} deg): {g['nfev']} evaluations in {g['wall_s']:.2f} s, "
-            f"fit rms {g['geometric']['rms_mm']:.4f} mm" + (f"; refined with LM ({si['refined']['nfev']} evaluations)" if si["refine"] else "")
+            f"fit rms {g['geometric']['rms_mm']:.4f} mm" + (f"; refined with LM, kept: from the {_FROM[si['refined']['from']]}" if si["refine"] else "")
         )
     lines.append("  not identified:")
     for p in js["parameters"]:
@@ -175,6 +178,9 @@ def run(args) -> int:
     lines.append(f"wrote {out}")
     emit(args, {"out": str(out), **{k: js[k] for k in ("fit", "identifiability", "outliers", "holdout")}}, "\n".join(lines))
     return 0
+
+
+_FROM = {"global": "global best", "start": "starting model (lower cost)"}
 
 
 def _progress_bar(args):
