@@ -95,15 +95,20 @@ def _links(robot: RobotModel, q: np.ndarray) -> np.ndarray:
     return T
 
 
-def frames(robot: RobotModel, q) -> np.ndarray:
-    """World poses of frames ``0..dof`` (0 is the base), shape ``(n, dof + 1, 4, 4)``."""
+def _frames_joint_major(robot: RobotModel, q) -> np.ndarray:
+    """World poses of frames ``0..dof``, joint-major ``(dof + 1, n, 4, 4)``."""
     L = _links(robot, check_q(robot, q))
     dof, n = L.shape[:2]
     F = np.empty((dof + 1, n, 4, 4))
     F[0] = robot.T_world_base
     for i in range(dof):
         np.matmul(F[i], L[i], out=F[i + 1])
-    return F.transpose(1, 0, 2, 3)
+    return F
+
+
+def frames(robot: RobotModel, q) -> np.ndarray:
+    """World poses of frames ``0..dof`` (0 is the base), shape ``(n, dof + 1, 4, 4)``."""
+    return _frames_joint_major(robot, q).transpose(1, 0, 2, 3)
 
 
 def fk_flange(robot: RobotModel, q) -> np.ndarray:
@@ -178,12 +183,8 @@ def tool_pose_and_jacobian(robot: RobotModel, q) -> tuple[np.ndarray, np.ndarray
     J : ndarray, shape (n, 6, dof)
         As :func:`jacobian`.
     """
-    L = _links(robot, check_q(robot, q))
-    dof, n = L.shape[:2]
-    F = np.empty((dof + 1, n, 4, 4))
-    F[0] = robot.T_world_base
-    for i in range(dof):
-        np.matmul(F[i], L[i], out=F[i + 1])
+    F = _frames_joint_major(robot, q)
+    dof, n = F.shape[0] - 1, F.shape[1]
     T = F[dof] @ robot.T_flange_tool
     Fz = F[1:] if robot.convention == "mdh" else F[:-1]  # frames holding the joint axes
     z = Fz[..., :3, 2] * robot.sign[:, None, None]  # (dof, n, 3)
