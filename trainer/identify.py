@@ -177,10 +177,23 @@ def _run_solver(prob, solver, *, refine, bounds_mm, bounds_deg, budget, seed, ma
     }
     nfev, wall = res.nfev, res.wall_s
     if refine:
+        # LM from the global best, and LM from the starting model (cheap next to the
+        # search): the lower cost is kept, so refining is never worse than plain LM.
         r = lm.solve(prob, None, x0=res.x, budget=max_nfev)
-        info["refined"] = {"cost": r.cost, "nfev": r.nfev, "wall_s": r.wall_s, "within_bounds": bool(bounds.contains(r.x))}
-        nfev, wall = nfev + r.nfev, wall + r.wall_s
-        res = r
+        r0 = lm.solve(prob, None, budget=max_nfev)
+        same = abs(r.cost - r0.cost) <= 1e-7 * max(r0.cost, 1e-300)  # LM tolerance, not a second minimum
+        best = r if (same or r.cost < r0.cost) else r0
+        info["refined"] = {
+            "from": "same" if same else ("global" if best is r else "start"),
+            "cost": best.cost,
+            "cost_from_global": r.cost,
+            "cost_from_start": r0.cost,
+            "nfev": r.nfev + r0.nfev,
+            "wall_s": r.wall_s + r0.wall_s,
+            "within_bounds": bool(bounds.contains(best.x)),
+        }
+        nfev, wall = nfev + r.nfev + r0.nfev, wall + r.wall_s + r0.wall_s
+        res = best
     info.update(nfev=nfev, wall_s=wall)
     return res, info
 
@@ -231,7 +244,9 @@ def identify(
         evaluations (default: the solver's, 6000) and the random ``seed``
         (default: a fresh one, recorded in ``fit["solver"]``).
     refine : bool
-        Polish the global solver's best point with (unbounded) LM.
+        Polish the global solver's best point with (unbounded) LM; LM from
+        the starting model runs too and the lower cost is kept, so the
+        result is never worse (in cost) than ``solver="lm"``.
     progress : callable, optional
         ``progress(nfev, best_cost)`` after every solver iteration.
     solver_options : dict, optional

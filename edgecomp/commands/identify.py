@@ -180,16 +180,22 @@ def run(args) -> int:
     return 0
 
 
-_FROM = {"global": "global best", "start": "starting model (lower cost)"}
+_FROM = {
+    "global": "global best (lower cost than LM from the start)",
+    "start": "starting model (lower cost than from the global best)",
+    "same": "global best (LM from the start reaches the same minimum)",
+}
 
 
 def _progress_bar(args):
     """A progress bar over the global solver's evaluation budget (none for LM)."""
     if args.solver == "lm":
         return None, None
+    from trainer.solvers import make_solver
+
     from ._common import progress
 
-    total = args.budget if args.budget is not None else 6000
+    total = args.budget if args.budget is not None else make_solver(args.solver).default_budget
     bar = progress(total=total, desc=f"identify ({args.solver})")
     if not hasattr(bar, "update"):
         return bar, None

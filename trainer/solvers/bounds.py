@@ -72,7 +72,8 @@ class Bounds:
         return (np.asarray(x, dtype=np.float64) - self.lower) / self.width
 
     def from_unit(self, u) -> np.ndarray:
-        return self.lower + np.asarray(u, dtype=np.float64) * self.width
+        """Inverse of :meth:`to_unit`; ``u`` in ``[0, 1]`` never leaves the box (no rounding past a wall)."""
+        return np.clip(self.lower + np.asarray(u, dtype=np.float64) * self.width, self.lower, self.upper)
 
 
 def _is_frame(name: str) -> bool:
