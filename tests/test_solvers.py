@@ -164,9 +164,9 @@ def test_lm_default_is_unchanged_unbounded_minpack(cases):
     assert res.info["method"] == "lm" and res.success
     # the normal equations hold at the solution: J^T r ~ 0 relative to |J^T| |r|
     assert np.abs(J.T @ r).max() < 1e-6 * np.linalg.norm(J, axis=0).max() * np.linalg.norm(r)
-    assert identify(robot, train).fit["solver"] == {
-        "name": "lm", "refine": False, "seed": None, "budget": None, "nfev": res.nfev, "wall_s": pytest.approx(0.0, abs=5.0)
-    }
+    si = identify(robot, train).fit["solver"]
+    assert (si["name"], si["refine"], si["seed"], si["budget"], si["nfev"]) == ("lm", False, None, None, res.nfev)
+    assert 0 < si["wall_s"] < 5
 
 
 # -- bounds, seeds ---------------------------------------------------------------------
