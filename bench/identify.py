@@ -36,6 +36,16 @@ def bench(kind: str, n: int, repeat: int) -> dict:
     return {"kind": kind, "n": n, "best_s": min(times), "median_s": float(np.median(times)), "nfev": cal.fit["nfev"], "fit": cal.fit["geometric"]}
 
 
+def results(quick: bool = False) -> list[dict]:
+    """Rows for ``edgecomp bench``: name, value, unit, target, pass."""
+    repeat = 1 if quick else 3
+    rows = []
+    for name, kind, n, target in (("identify, 500 poses", "pose", 500, 5.0), ("identify, 10,000 points", "point", 10_000, 60.0)):
+        r = bench(kind, n, repeat)
+        rows.append({"name": name, "value": r["median_s"], "unit": "s", "target": target, "pass": r["median_s"] <= target})
+    return rows
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--repeat", type=int, default=3)

@@ -102,6 +102,11 @@ def run(robot_name: str, repeat: int) -> list[dict]:
     return rows
 
 
+def results(quick: bool = False) -> list[dict]:
+    """Rows for ``edgecomp bench``: name, value, unit, target, pass."""
+    return run("kuka-kr300-r2500", 1 if quick else 3)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--robot", default="kuka-kr300-r2500", help="robot file or built-in name (default: %(default)s)")

@@ -25,6 +25,7 @@ COMMANDS = {
     "simulate": ("edgecomp.commands.simulate", "measurements from the built-in simulated robot"),
     "identify": ("edgecomp.commands.identify", "identify the robot's geometry (DH, base, tool) from tracker data"),
     "demo": ("edgecomp.commands.demo", "the whole story on the built-in simulated robot (no hardware)"),
+    "bench": ("edgecomp.commands.bench", "run every benchmark, one table, bench/RESULTS.md"),
 }
 
 EPILOG = """\
