@@ -3,7 +3,7 @@
 #   make test   - set up everything, then run the test suite
 # Set-up is idempotent: a venv in .venv with the pinned CPU torch wheel first
 # (a looser requirement can pull a multi-GB CUDA build), then edgecomp with
-# all extras; Debian tools the tests drive (mbpoll, socat, can-utils) when
+# all extras; Debian tools the tests drive (mbpoll, socat, can-utils, chromium) when
 # they are missing and apt-get is available.
 
 PYTHON ?= python3
@@ -23,13 +23,13 @@ $(VENV)/.installed: pyproject.toml
 	touch $@
 
 system-deps:
-	@missing=""; for t in mbpoll socat slcan_attach; do command -v $$t >/dev/null 2>&1 || missing="$$missing $$t"; done; \
+	@missing=""; for t in mbpoll socat slcan_attach chromium; do command -v $$t >/dev/null 2>&1 || missing="$$missing $$t"; done; \
 	if [ -n "$$missing" ]; then \
 	  if command -v apt-get >/dev/null 2>&1 && [ "$$(id -u)" = 0 ]; then \
 	    echo "installing Debian packages for:$$missing"; \
-	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq mbpoll socat can-utils >/dev/null; \
+	    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq mbpoll socat can-utils chromium >/dev/null; \
 	  else \
-	    echo "warning: missing$$missing; install Debian packages mbpoll socat can-utils (tests that drive them will fail)"; \
+	    echo "warning: missing$$missing; install Debian packages mbpoll socat can-utils chromium (tests that drive them will fail or skip)"; \
 	  fi; \
 	fi
 

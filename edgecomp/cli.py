@@ -24,7 +24,10 @@ COMMANDS = {
     "robots": ("edgecomp.commands.robots", "list the built-in robot models, or show one"),
     "simulate": ("edgecomp.commands.simulate", "measurements from the built-in simulated robot"),
     "identify": ("edgecomp.commands.identify", "identify the robot's geometry (DH, base, tool) from tracker data"),
+    "predict": ("edgecomp.commands.predict", "predicted measured points (x, y, z mm) of a compensator model for joints J.csv"),
+    "compensate": ("edgecomp.commands.compensate", "batch compensation: corrected joints for an offline program's J.csv"),
     "demo": ("edgecomp.commands.demo", "the whole story on the built-in simulated robot (no hardware)"),
+    "report": ("edgecomp.commands.report", "one self-contained HTML report with the figures inline"),
     "bench": ("edgecomp.commands.bench", "run every benchmark, one table, bench/RESULTS.md"),
 }
 
