@@ -18,6 +18,8 @@ Conventions per joint ``i`` (``theta_i = sign_i * q_i + theta_offset_i``):
 
 from __future__ import annotations
 
+import weakref
+
 import numpy as np
 
 from .errors import InputError
@@ -25,6 +27,8 @@ from .robot import RobotModel
 from .transforms import euler_xyz_rate_axes, matrix_to_euler_xyz
 
 __all__ = [
+    "link_coefficients",
+    "joint_axes_local",
     "joint_transforms",
     "frames",
     "fk_flange",
@@ -58,40 +62,86 @@ def joint_transforms(robot: RobotModel, q) -> np.ndarray:
     return _links(robot, check_q(robot, q)).transpose(1, 0, 2, 3)
 
 
+def link_coefficients(robot: RobotModel) -> np.ndarray:
+    """The link transforms as linear functions of ``cos theta`` and ``sin theta``.
+
+    The one definition of the ``dh`` / ``mdh`` link matrices (see the module
+    notes): every entry of a link transform is one of ``cos theta``,
+    ``sin theta`` or a constant, times a constant, so
+
+    ``F_{i-1} -> F_i = cos(theta_i) C[i, 0] + sin(theta_i) C[i, 1] + C[i, 2]``.
+
+    The numpy kinematics below and the ONNX compensator graph
+    (``trainer/onnxgraph``) both build their link matrices from these
+    coefficients.
+
+    Returns
+    -------
+    C : ndarray, shape (dof, 3, 4, 4)
+        Coefficients of ``cos theta``, ``sin theta`` and ``1`` per joint
+        (translations in m); read-only (cached per robot, which is immutable).
+    """
+    C = _LINK_COEFFICIENTS.get(robot)
+    if C is None:
+        C = _link_coefficients(robot)
+        C.setflags(write=False)
+        _LINK_COEFFICIENTS[robot] = C
+    return C
+
+
+_LINK_COEFFICIENTS: "weakref.WeakKeyDictionary[RobotModel, np.ndarray]" = weakref.WeakKeyDictionary()
+
+
+def _link_coefficients(robot: RobotModel) -> np.ndarray:
+    ca, sa = np.cos(robot.alpha), np.sin(robot.alpha)
+    a, d = robot.a, robot.d
+    C = np.zeros((robot.dof, 3, 4, 4))
+    cos_, sin_, one = C[:, 0], C[:, 1], C[:, 2]
+    if robot.convention == "mdh":  # RotX(alpha) TransX(a) RotZ(theta) TransZ(d)
+        cos_[:, 0, 0], sin_[:, 0, 1], one[:, 0, 3] = 1.0, -1.0, a
+        sin_[:, 1, 0], cos_[:, 1, 1], one[:, 1, 2], one[:, 1, 3] = ca, ca, -sa, -sa * d
+        sin_[:, 2, 0], cos_[:, 2, 1], one[:, 2, 2], one[:, 2, 3] = sa, sa, ca, ca * d
+    else:  # RotZ(theta) TransZ(d) TransX(a) RotX(alpha)
+        cos_[:, 0, 0], sin_[:, 0, 1], sin_[:, 0, 2], cos_[:, 0, 3] = 1.0, -ca, sa, a
+        sin_[:, 1, 0], cos_[:, 1, 1], cos_[:, 1, 2], sin_[:, 1, 3] = 1.0, ca, -sa, a
+        one[:, 2, 1], one[:, 2, 2], one[:, 2, 3] = sa, ca, d
+    one[:, 3, 3] = 1.0
+    return C
+
+
+def joint_axes_local(robot: RobotModel) -> np.ndarray:
+    """Joint axes in the frame before each joint, homogeneous, sign applied.
+
+    Joint ``i`` turns about ``z`` of frame ``i-1`` (``dh``) or of frame ``i``
+    (``mdh``); for ``mdh`` that axis does not depend on ``theta_i``, so both
+    are fixed in frame ``i-1``: ``F_{i-1} @ A[i]`` gives, in the world frame,
+    the column ``[sign_i * z_i; 0]`` (the axis, oriented so that ``q`` turns
+    positively about it) and ``[o_i; 1]`` (a point on it).
+
+    Returns
+    -------
+    A : ndarray, shape (dof, 4, 2)
+    """
+    if robot.convention == "mdh":
+        C = link_coefficients(robot)
+        if np.any(C[:, :2, :, 2:]):  # pragma: no cover - a property of the mdh table above
+            raise AssertionError("mdh link: z axis and origin of frame i must not depend on theta_i")
+        A = C[:, 2, :, 2:].copy()
+    else:
+        A = np.zeros((robot.dof, 4, 2))
+        A[:, 2, 0] = 1.0
+        A[:, 3, 1] = 1.0
+    A[:, :, 0] *= robot.sign[:, None]
+    return A
+
+
 def _links(robot: RobotModel, q: np.ndarray) -> np.ndarray:
     """Link transforms, joint-major ``(dof, n, 4, 4)`` so each joint's block is contiguous."""
     th = (robot.sign * q + robot.theta_offset).T
-    ct, st = np.cos(th), np.sin(th)
-    ca = np.cos(robot.alpha)[:, None]
-    sa = np.sin(robot.alpha)[:, None]
-    a = robot.a[:, None]
-    d = robot.d[:, None]
-    T = np.zeros(th.shape + (4, 4))
-    if robot.convention == "mdh":
-        T[..., 0, 0] = ct
-        T[..., 0, 1] = -st
-        T[..., 0, 3] = a
-        T[..., 1, 0] = st * ca
-        T[..., 1, 1] = ct * ca
-        T[..., 1, 2] = -sa
-        T[..., 1, 3] = -sa * d
-        T[..., 2, 0] = st * sa
-        T[..., 2, 1] = ct * sa
-        T[..., 2, 2] = ca
-        T[..., 2, 3] = ca * d
-    else:
-        T[..., 0, 0] = ct
-        T[..., 0, 1] = -st * ca
-        T[..., 0, 2] = st * sa
-        T[..., 0, 3] = a * ct
-        T[..., 1, 0] = st
-        T[..., 1, 1] = ct * ca
-        T[..., 1, 2] = -ct * sa
-        T[..., 1, 3] = a * st
-        T[..., 2, 1] = sa
-        T[..., 2, 2] = ca
-        T[..., 2, 3] = d
-    T[..., 3, 3] = 1.0
+    C = link_coefficients(robot)[:, :, None]  # (dof, 3, 1, 4, 4)
+    T = np.cos(th)[..., None, None] * C[:, 0]
+    T += np.sin(th)[..., None, None] * C[:, 1]
+    T += C[:, 2]
     return T
 
 
