@@ -133,3 +133,17 @@ def test_position_only_converges_on_almost_all_of_the_workspace(kr300):
     assert (err < 1e-6).mean() >= 0.995
     np.testing.assert_array_equal(res.converged, res.pos_err_m <= 1e-6)
     assert np.degrees(np.abs(res.q_cmd - q).max()) < 5.0  # bounded even where it does not converge
+
+
+def test_divergence_guard_returns_the_target_unchanged(kr300):
+    # an unreachable hybrid target (the model says the robot is 3 m off): the iteration
+    # runs away; the guard must return q itself and flag the rows, never a wild command
+    sim = _geometric_sim(kr300)
+    q = sim.sample_joints(20, rng=np.random.default_rng(7))
+    res = hybrid_compensate(sim.true_model, q, target_model=kr300, residual=lambda c: np.tile([3.0, 0.0, 0.0], (len(c), 1)))
+    np.testing.assert_array_equal(res.q_cmd, q)
+    assert not res.converged.any()
+    # NaN from the residual model counts as wild too
+    res = hybrid_compensate(sim.true_model, q, target_model=kr300, residual=lambda c: np.full((len(c), 3), np.nan))
+    np.testing.assert_array_equal(res.q_cmd, q)
+    assert not res.converged.any()

@@ -39,6 +39,11 @@ tens of degrees — physically the wrong answer), position-only on 99.9 %
 (the others sit at the stretched-arm boundary). ``position_only=False`` is
 there for pose-measured robots used away from the wrist singularity.
 
+Divergence guard: a row whose command ends further than
+``max_correction_rad`` (0.1 rad) from ``q`` on any joint gets ``q`` back
+(uncompensated) and ``converged = False`` — the graph does the same with a
+``Where``.
+
 Tolerance and cap: ``n_iter`` fixed steps (default 4); the returned
 ``pos_err_m`` / ``rot_err_rad`` are the hybrid-model errors after the last step,
 and ``converged`` is ``pos_err_m <= tol_pos_m`` (default 1 µm) and
@@ -56,9 +61,15 @@ from runtime.errors import InputError
 from runtime.kinematics import check_q, fk_tool, jacobian
 from runtime.robot import RobotModel
 
-__all__ = ["CompensationResult", "hybrid_compensate", "hybrid_pose", "DEFAULT_N_ITER", "DEFAULT_DAMPING"]
+__all__ = ["CompensationResult", "hybrid_compensate", "hybrid_pose", "DEFAULT_N_ITER", "DEFAULT_DAMPING",
+           "MAX_CORRECTION_RAD"]
 
 DEFAULT_N_ITER = 4
+#: A command further than this from the target on any joint [rad] is not a
+#: correction but a diverged iteration (stretched arm, singularity): the target
+#: is returned unchanged and the row reported as not converged. Real corrections
+#: are a few mrad; 0.1 rad (5.7 deg) leaves a wide margin.
+MAX_CORRECTION_RAD = 0.1
 #: λ of ``J Jᵀ + λ I`` [m² / rad²]; negligible against the 0.01–1 eigenvalues of a
 #: regular configuration, keeps the solve finite at a singularity.
 DEFAULT_DAMPING = 1e-6
@@ -137,6 +148,7 @@ def hybrid_compensate(
     damping: float = DEFAULT_DAMPING,
     tol_pos_m: float = 1e-6,
     tol_rot_rad: float = 1e-6,
+    max_correction_rad: float = MAX_CORRECTION_RAD,
 ) -> CompensationResult:
     """Joint commands whose hybrid-model pose equals the nominal pose of ``q``.
 
@@ -159,6 +171,10 @@ def hybrid_compensate(
         papers compensate; see the module notes for the 6D option.
     damping : float
         λ in ``J Jᵀ + λ I``.
+    max_correction_rad : float
+        Rows whose command moved further than this on any joint are diverged
+        iterations: their command is the target ``q`` itself (uncompensated,
+        never a wild command) and they are reported as not converged.
 
     Returns
     -------
@@ -180,10 +196,12 @@ def hybrid_compensate(
         e, _, _ = _error(model, c, p_des, R_des, residual, rows)
         y = np.linalg.solve(A, e[:, :, None])
         c = c + (Jt @ y)[:, :, 0]
+    wild = ~(np.abs(c - q).max(axis=1) <= max_correction_rad)  # NaN counts as wild
+    c[wild] = q[wild]
     _, e_p, e_r = _error(model, c, p_des, R_des, residual, rows)
     pos_err = np.linalg.norm(e_p, axis=1)
     rot_err = np.linalg.norm(e_r, axis=1)
-    ok = pos_err <= tol_pos_m
+    ok = (pos_err <= tol_pos_m) & ~wild
     if not position_only:
         ok &= rot_err <= tol_rot_rad
     return CompensationResult(q_cmd=c, pos_err_m=pos_err, rot_err_rad=rot_err, converged=ok, iterations=int(n_iter))

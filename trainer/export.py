@@ -51,6 +51,7 @@ key                        value
 ``edgecomp.inverse_iter``  bpnn only: fixed-point steps of the joint-map inverse in ``p``
 ``edgecomp.position_only`` ``true`` | ``false``: rows of the compensation error (not bpnn)
 ``edgecomp.damping``       λ of ``J Jᵀ + λ I`` [m²/rad²] (not bpnn)
+``edgecomp.max_correction_rad`` divergence guard: a row whose command moved further returns q (not bpnn)
 ``edgecomp.residual``      JSON ``{"kind", "n_outputs", "size"}`` of the residual spec, or ``null``
 ``edgecomp.tracker``       JSON 4×4 ``T_tracker_base`` (m) — only when the calibration has one
 ``edgecomp.metrics``       JSON object: ``holdout`` (as given to the exporter, CONTRACT form
@@ -83,7 +84,7 @@ from runtime.kinematics import check_q, fk_point
 from runtime.robot import RobotModel
 from runtime.transforms import invert_T
 
-from .compensation import DEFAULT_DAMPING, DEFAULT_N_ITER, hybrid_compensate
+from .compensation import DEFAULT_DAMPING, DEFAULT_N_ITER, MAX_CORRECTION_RAD, hybrid_compensate
 from .onnxgraph.builder import OPSET, GraphBuilder
 from .onnxgraph.compensation import bpnn_graph, chord_newton_graph
 from .onnxgraph.specs import check_spec
@@ -407,6 +408,7 @@ def _metadata(s: _Setup, *, outputs, n_iter, inverse_iter, metrics, selftest, cr
     else:
         m["edgecomp.position_only"] = "true" if s.position_only else "false"
         m["edgecomp.damping"] = repr(s.damping)
+        m["edgecomp.max_correction_rad"] = repr(MAX_CORRECTION_RAD)
     m["edgecomp.residual"] = json.dumps(None if s.spec is None else _spec_summary(s.spec))
     if s.T_tracker_base is not None:
         m["edgecomp.tracker"] = json.dumps(np.asarray(s.T_tracker_base).tolist())

@@ -31,6 +31,7 @@ import numpy as np
 
 from runtime.robot import RobotModel
 
+from ..compensation import MAX_CORRECTION_RAD
 from . import kinematics as kin
 from .builder import GraphBuilder
 from .residuals import gpr_sigma, mlp, residual_rows
@@ -105,6 +106,11 @@ def chord_newton_graph(
         if res is not None:
             f = g.op("Concat", f, res, axis=2)
         c = g.op("Add", c, g.op("Add", g.matmul(f, W), b))
+    # divergence guard (trainer.compensation.MAX_CORRECTION_RAD): a wild row gets q back;
+    # Not(dev <= bound) so that a NaN counts as wild, as in the reference
+    dev = g.op("ReduceMax", g.op("Abs", g.op("Sub", c, q3)), axes=[1, 2], keepdims=1)  # (N, 1, 1)
+    wild = g.op("Not", g.op("LessOrEqual", dev, g.const(np.array(MAX_CORRECTION_RAD))))
+    c = g.op("Where", wild, q3, c)
     out = {"q_cmd": g.reshape(c, [0, dof])}
 
     p = kin.position(g, T0)
