@@ -679,3 +679,16 @@ def test_cli_helper_keeps_the_signature(tmp_path, capsys):
     m = read_data_arg(args, p, argparse.Namespace(dof=6))
     assert m.kind == "point"
     assert "warning:" in capsys.readouterr().err
+
+
+def test_atomic_outputs_get_normal_permissions(tmp_path):
+    import os
+
+    from runtime.fileio import atomic_write_text
+
+    old = os.umask(0o022)
+    try:
+        p = atomic_write_text(tmp_path / "out.csv", "x\n")
+    finally:
+        os.umask(old)
+    assert (p.stat().st_mode & 0o777) == 0o644
