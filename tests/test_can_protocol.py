@@ -91,7 +91,8 @@ def test_e2e_crc_is_crc8_over_data_id_and_bytes_1_to_7(data_id, frame):
 
 
 def test_dbc_matches_frame_table(db):
-    by_id = {m.frame_id: m for m in db.messages}
+    # the IMU frames (0x130-0x13F) are held to the DBC by tests/test_imu_frames.py
+    by_id = {m.frame_id: m for m in db.messages if m.frame_id not in cp.IMU_ID_RANGE}
     assert set(by_id) == set(cp.FRAMES)
     for can_id, fdef in cp.FRAMES.items():
         m = by_id[can_id]
@@ -109,8 +110,7 @@ def test_dbc_matches_frame_table(db):
             assert s.scale == scale and s.offset == 0
             limit = cp.JOINT_LIMIT_DEG if s.unit == "deg" else cp.POSITION_LIMIT_MM
             assert (s.minimum, s.maximum) == (-limit, limit)
-    # IMU range is reserved: no message there yet
-    assert not set(cp.IMU_ID_RANGE) & set(by_id)
+    assert not set(cp.IMU_ID_RANGE) & set(cp.FRAMES)
     status = by_id[cp.STATUS_ID]
     choices = status.get_signal_by_name("State").choices
     assert {int(k): str(v) for k, v in choices.items()} == {int(s): s.name for s in State}

@@ -181,7 +181,8 @@ def _calibration(cal: dict) -> str:
     idf = cal.get("identifiability", {})
     verdict = idf.get("verdict") or (
         f"{len(ident)} parameters identified, {len(other)} fixed at nominal "
-        f"(condition number {_num(cal.get('condition_number'), 1)})"
+        f"(condition number of the scaled Jacobian {_num(cal.get('condition_number', idf.get('condition_number')), 1)}; "
+        "well conditioned below ~100)"
     )
     out.append(f"<p><b>Identifiability:</b> {_esc(verdict)}</p>")
     if ident:

@@ -60,7 +60,7 @@ def run(args) -> int:
     if args.calib:
         cal = _read_json(args.calib, "calibration file")
         run_rec["calibration"] = cal
-        run_rec.setdefault("robot", (cal.get("robot") or {}).get("name") if isinstance(cal.get("robot"), dict) else cal.get("robot"))
+        run_rec.setdefault("robot", cal.get("robot"))
     if args.plan:
         run_rec["plan"] = _read_json(args.plan, "planner session")
     if args.title:

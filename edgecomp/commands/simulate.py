@@ -52,11 +52,15 @@ def add_arguments(p) -> None:
     p.add_argument("--n", type=int, metavar="N", help="number of measured configurations (not with --joints)")
     p.add_argument(
         "--kind",
-        choices=("point", "pose", "smr3", "distance"),
+        choices=("point", "pose", "smr3", "distance", "imu"),
         default="point",
         help="point: one SMR at the tool point; pose: 6D probe; smr3: three SMRs on the tool; "
-        "distance: draw-wire length to a fixed anchor (default point)",
+        "distance: draw-wire length to a fixed anchor (default point); "
+        "imu: --n samples at 100 Hz of an IMU on the tool along the imu paper's trajectories, "
+        "with the TRUE TCP path (docs/imu.md)",
     )
+    p.add_argument("--imu-noise", type=float, default=1.0, metavar="K",
+                   help="--kind imu: scale of the sensor errors (1: a calibrated BNO055, 0: none; default 1)")
     add_output_options(p, out_help="measurement file D.csv")
     p.add_argument("--seed", type=int, default=0, metavar="S", help="seed of the configurations and the noise (default 0)")
     p.add_argument(
@@ -114,6 +118,10 @@ def _check_args(args):
 
 
 def run(args) -> int:
+    if args.kind == "imu":
+        from ._simulate_imu import run_imu
+
+        return run_imu(args)
     import numpy as np
 
     from runtime.errors import InputError
