@@ -516,7 +516,14 @@ port = {port}
         first = lockstep_slcan(q[:20])
         # a bus error mid-run: a line the slcan parser chokes on kills the daemon's receive thread
         bus.serialPortOrig.write(b"t1ZZ8\r")
-        time.sleep(0.5)
+        # wait for the daemon to see the error and reconnect (back-off is longer on a loaded machine)
+        deadline = time.monotonic() + 15
+        while time.monotonic() < deadline:
+            s = parse_prometheus_text(fetch(f"http://127.0.0.1:{port}/metrics"))
+            if s.get("edgecomp_can_reconnects_total", {}).get((("bus", "source"),), 0) >= 1:
+                break
+            time.sleep(0.1)
+        time.sleep(0.2)
         second = lockstep_slcan(q[20:40])
         # SIGHUP with a garbage model file: the old model stays
         live.write_bytes(os.urandom(3000))
