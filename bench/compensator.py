@@ -205,8 +205,11 @@ def rows_for(m: dict, label: str) -> list[dict]:
     out = [
         row("single p50", m["single_p50_us"], "us", p50_t),
         row("single p99", m["single_p99_us"], "us", p99_t),
+        row("single p99, CPU time", m["single_cpu_p99_us"], "us", None),
         row(f"batch {m['batch_n']}", m["batch_per_s"], "cmd/s", batch_t, ">="),
     ]
+    out[2]["note"] = (f"{label}: the same calls in this thread's CPU time (without waiting for a core), informational; "
+                      f"max wall-clock call {m['single_max_us']:.0f} us")
     out[0]["note"] = note
     return out
 
@@ -220,7 +223,7 @@ def results(quick: bool = False) -> list[dict]:
         paths, notes = _exported_models(Path(d))
         for p in paths:
             m = measure(p, **kw)
-            rows += rows_for(m, m["kind"])
+            rows += rows_for(m, {"gpr": "gpr 30 pts", "bpnn": "bpnn 6-30-15-6"}.get(m["kind"], m["kind"]))
     for n in notes:
         rows.append({"name": n[:120], "value": None, "unit": "", "target": None, "pass": None})
     return rows

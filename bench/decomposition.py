@@ -2,6 +2,7 @@
 
     python bench/decomposition.py                  # markdown table on stdout
     python bench/decomposition.py --out table.md   # ... or into a file (atomically)
+    edgecomp bench --only decomposition            # position mean / max per scenario, informational rows
 
 Protocol: the simulated KUKA KR300 R2500 (``SimulatedRobot``, robot seed
 ``--robot-seed``), split joints 1-3 / 4-6, reference configuration
@@ -184,6 +185,44 @@ def table(rows: list[dict]) -> str:
             f"| {_fmt(r['effect_pos_mean_mm'])} / {_fmt(r['effect_pos_max_mm'])} |"
         )
     return "\n".join(out)
+
+
+#: short names of the scenarios for the rows of ``edgecomp bench``
+SHORT = {
+    "geometry only": "geometry",
+    "gear errors only": "gears",
+    "geometry + gear errors": "geometry + gears",
+    "geometry + constant thermal state (dT 10 K)": "geometry + thermal state",
+    "gravity compliance only": "compliance",
+    "geometry + gravity compliance": "geometry + compliance",
+    "geometry + compliance, payload x3": "geometry + compliance, payload x3",
+    "default SimConfig (geometry + compliance + gear), TRUE poses": "default SimConfig, TRUE",
+    "geometry + thermal drift during the session (0.3 mm, cold start, 20 s/point)": "geometry + thermal drift",
+    "default SimConfig, measured 6-D probe poses (noise)": "default SimConfig, 6-D probe",
+    "default SimConfig, measured smr3 poses (noise)": "default SimConfig, smr3",
+}
+
+
+def results(quick: bool = False) -> list[dict]:
+    """Rows for ``edgecomp bench``: composed vs direct TRUE pose per scenario (informational, no targets).
+
+    The protocol is cheap (about 2 s), so ``quick`` runs it unchanged: the
+    paper's m = 125, n = 175 (21,875 composed poses) on the KR300, robot seed 0.
+    Exact compositions (geometry, gears, a constant thermal state) show ~1e-12 mm.
+    """
+    rows = []
+    for r in run():
+        label = SHORT.get(r["scenario"], r["scenario"])
+        note = (f"{r['scenario']}: {r['n_measurements']} measurements -> {r['n_composed']} composed poses; "
+                f"orientation mean / max {r['rot_mean_deg']:.3g} / {r['rot_max_deg']:.3g} deg; the effect itself "
+                f"{r['effect_pos_mean_mm']:.3g} / {r['effect_pos_max_mm']:.3g} mm (mean / max)")
+        if "direct_noise_pos_mean_mm" in r:
+            note += f"; a direct measurement's own noise {r['direct_noise_pos_mean_mm']:.3g} mm mean"
+        rows.append({"name": f"{label}: position mean", "value": r["pos_mean_mm"], "unit": "mm", "target": None,
+                     "pass": None, "note": note})
+        rows.append({"name": f"{label}: position max", "value": r["pos_max_mm"], "unit": "mm", "target": None,
+                     "pass": None})
+    return rows
 
 
 def main(argv=None) -> int:

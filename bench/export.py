@@ -2,6 +2,7 @@
 
     python bench/export.py            # table: kind, nodes, file size, n_iter, single-call p50
     python bench/export.py --json
+    edgecomp bench --only export      # nodes and file sizes, informational rows
 
 Per model kind, on the KR300 (6 joints) and the LBR iiwa (7 joints): graph
 nodes (onnxruntime costs roughly 0.3-0.5 µs per node per call on small
@@ -130,7 +131,10 @@ def results(quick: bool = False) -> list[dict]:
     """Rows for ``edgecomp bench`` (informational: no targets; latency targets are bench/compensator.py)."""
     rows = []
     for r in bench(repeat=300 if quick else 3000):
-        rows.append({"name": f"{_label(r)}: nodes", "value": r["nodes"], "unit": "nodes", "target": None, "pass": None})
+        rows.append({"name": f"{_label(r)}: nodes", "value": r["nodes"], "unit": "nodes", "target": None, "pass": None,
+                     "note": f"{r['robot']} {r['kind']}: {r['size_bytes']} bytes, n_iter {r['n_iter']}, inverse_iter "
+                             f"{r['inverse_iter']}; one call through a bare onnxruntime session p50 "
+                             f"{r['p50_us']:.1f} us (the compensator's latency: bench/compensator.py)"})
         rows.append({"name": f"{_label(r)}: file", "value": round(r["size_bytes"] / 1024, 1), "unit": "KiB",
                      "target": None, "pass": None})
     return rows

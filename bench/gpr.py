@@ -3,6 +3,7 @@
     python bench/gpr.py                                   # markdown on stdout
     python bench/gpr.py --out bench/gpr-results.md --force
     python bench/gpr.py --quick                           # one robot seed, fewer repetitions
+    edgecomp bench --only gpr [--quick]                   # the rows of the project table
 
 Protocol (the paper's, sections II-C, III and V-A, on the simulated robot):
 
@@ -28,7 +29,9 @@ Protocol (the paper's, sections II-C, III and V-A, on the simulated robot):
    on a validation split) trained on the same points as the active learner,
    and one on 400 random points.
 6. Timing: one active-learning iteration (GPR fit with its restarts + sigma
-   over a 10,000-point candidate grid + argmax) at 5 and at 30 measurements.
+   over a 10,000-point candidate grid + argmax) at 5 and at 30 measurements,
+   BLAS threads as configured (the target) and limited to one. The accuracy
+   runs (1-5, 7) use one BLAS thread: same figures, less wall time.
 7. Robustness: the protocol for robot seeds 0-7 and two simulator settings.
 """
 
@@ -49,7 +52,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from runtime.fileio import atomic_write_text  # noqa: E402
+from runtime.fileio import atomic_write_text, check_output  # noqa: E402
 from runtime.kinematics import fk_point  # noqa: E402
 from runtime.robot import load_robot  # noqa: E402
 from trainer.calibration import error_stats  # noqa: E402
@@ -178,22 +181,50 @@ def protocol(robot, robot_seed: int, overrides: dict, *, baselines: bool, n_cand
     return out
 
 
-def time_iteration(robot, *, reps: int) -> dict:
-    """One active-learning iteration on a 10,000-point grid, at 5 and at 30 measurements."""
+def one_blas_thread():
+    """Context: OpenBLAS on one thread (``threadpoolctl``), for the accuracy runs.
+
+    Not a change of the figures (the protocol of robot_seed 0 gives the same numbers to the last digit
+    with and without it), only of the wall time: SciPy >= 1.15's L-BFGS-B calls BLAS at every step and
+    a multi-threaded OpenBLAS makes those calls slow on a busy machine (scipy issues 22438, 23191).
+    The timing rows measure the iteration both ways.
+    """
+    from threadpoolctl import threadpool_limits
+
+    return threadpool_limits(limits=1, user_api="blas")
+
+
+def time_iteration(robot, *, reps: int, blas_threads: int | None = None) -> dict:
+    """One active-learning iteration on a 10,000-point grid, at 5 and at 30 measurements.
+
+    ``blas_threads``: run the iteration under ``threadpoolctl.threadpool_limits(blas_threads, "blas")``
+    (None: as configured, what ``edgecomp plan`` does). SciPy >= 1.15's L-BFGS-B calls BLAS, and a
+    multi-threaded OpenBLAS makes each of its steps slow on a busy machine (scipy issues 22438, 23191).
+    """
+    import contextlib
+
     sim = SimulatedRobot(robot, SimConfig(**CONFIGS[MAIN][0]))
     S = candidate_grid(robot, SUB.bounds(robot), 10_000, seed=0)
-    out = {"n_candidates": int(S.shape[0]), "load_avg_1min": os.getloadavg()[0]}
+    out = {"n_candidates": int(S.shape[0]), "load_avg_1min": os.getloadavg()[0], "blas_threads": blas_threads}
+    if blas_threads is None:
+        limit = contextlib.nullcontext
+    else:
+        from threadpoolctl import threadpool_limits
+
+        def limit():
+            return threadpool_limits(limits=blas_threads, user_api="blas")
     for n in (5, 30):
         session = PlanSession.create(robot, S, settings=PlanSettings())
         idx = np.random.default_rng(n).choice(len(S), n, replace=False)
         session.add_measurements(sim.measure(S[idx], "point", rng=np.random.default_rng(0)))
         times = []
         for _ in range(reps):
-            t = time.perf_counter()
-            gpr = session.fit()
-            sig = session.sigma_map(gpr)
-            int(np.argmax(np.where(session._free(), sig, -np.inf)))
-            times.append(time.perf_counter() - t)
+            with limit():
+                t = time.perf_counter()
+                gpr = session.fit()
+                sig = session.sigma_map(gpr)
+                int(np.argmax(np.where(session._free(), sig, -np.inf)))
+                times.append(time.perf_counter() - t)
         out[n] = {"median_s": statistics.median(times), "max_s": max(times), "min_s": min(times), "reps": reps}
     return out
 
@@ -226,7 +257,8 @@ def _mm(s: dict) -> str:
     return f"{s['mean']:.3f} | {s['max']:.3f}"
 
 
-def markdown(main: dict, timing: dict, sweep: dict, auto_s: float | None, elapsed: float, quick: bool) -> str:
+def markdown(main: dict, timing: dict, sweep: dict, auto_s: float | None, elapsed: float, quick: bool,
+             timing_1: dict | None = None) -> str:
     over, why = CONFIGS[MAIN]
     L = ["# Hybrid GPR with active learning on the simulated KR300 (hybrid-gpr paper, Tables I and VII)", "",
          f"Produced by `python bench/gpr.py{' --quick' if quick else ''}` in {elapsed:.0f} s on {platform.machine()}, "
@@ -290,6 +322,12 @@ def markdown(main: dict, timing: dict, sweep: dict, auto_s: float | None, elapse
         t = timing[n]
         L.append(f"| {n} | {t['median_s']:.3f} | {t['min_s']:.3f} | {t['max_s']:.3f} | ≤ {TARGET_ITER_S} s |")
     L.append("")
+    if timing_1 is not None:
+        L += [f"The same with OpenBLAS limited to {timing_1['blas_threads']} thread (`threadpoolctl`): median "
+              + ", ".join(f"{timing_1[n]['median_s']:.3f} s at {n}" for n in (5, 30))
+              + " measurements. SciPy >= 1.15's L-BFGS-B calls BLAS at every step, and with a multi-threaded "
+              "OpenBLAS on a busy machine those tiny calls cost more than the fit itself (scipy issues 22438, "
+              "23191; botorch wraps its fits in `threadpool_limits(1, 'blas')` for the same reason).", ""]
     if auto_s is not None:
         L += [f"`edgecomp plan auto --robot {ROBOT} --region cell.toml` (its defaults: simulator defaults, "
               f"50 identification poses, {N_CAND} candidates): {auto_s:.1f} s wall.", ""]
@@ -355,21 +393,60 @@ def _observations(main: dict, sweep: dict) -> list[str]:
 
 
 def results(quick: bool = False) -> list[dict]:
-    """Rows for ``edgecomp bench``."""
+    """Rows for ``edgecomp bench`` (quick: fewer timing repetitions, no sweep over robot seeds).
+
+    The pass/fail rows are the protocol on robot_seed 0 (the must-show). The full run adds the
+    same protocol for robot seeds 0-7 as an informational row.
+    """
     robot = load_robot(ROBOT)
-    main = protocol(robot, 0, CONFIGS[MAIN][0], baselines=False)
-    timing = time_iteration(robot, reps=2 if quick else 5)
+    with one_blas_thread():
+        main = protocol(robot, 0, CONFIGS[MAIN][0], baselines=False)
+    reps = 3 if quick else 7
+    timing = time_iteration(robot, reps=reps)
+    timing_1 = time_iteration(robot, reps=reps, blas_threads=1)
     note = f"simulated KR300, SimConfig({', '.join(f'{k}={v:g}' for k, v in CONFIGS[MAIN][0].items())}), robot_seed 0"
-    return [
-        {"name": "AL iteration, 10,000-point grid, 30 points", "value": timing[30]["median_s"], "unit": "s",
-         "target": TARGET_ITER_S, "pass": timing[30]["median_s"] <= TARGET_ITER_S},
+    rows = []
+    for n in (5, 30):
+        v = timing[n]["median_s"]
+        row = {"name": f"AL iteration, 10,000-point grid, {n} points", "value": v, "unit": "s",
+               "target": TARGET_ITER_S, "pass": v <= TARGET_ITER_S}
+        if n == 5:
+            row["note"] = (f"median of {reps}: GPR fit (L-BFGS-B, 2 restarts) + sigma over 10,000 candidates + argmax, "
+                           f"BLAS threads as configured; load average {timing['load_avg_1min']:.1f} on "
+                           f"{os.cpu_count()} cores")
+        rows.append(row)
+    rows.append({"name": "AL iteration, 30 points, 1 BLAS thread", "value": timing_1[30]["median_s"], "unit": "s",
+                 "target": None, "pass": None,
+                 "note": f"the same under threadpool_limits(1, 'blas'): {timing_1[5]['median_s']:.3f} s at 5 points; "
+                         "SciPy >= 1.15's L-BFGS-B calls BLAS every step, slow with multi-threaded OpenBLAS on a "
+                         "busy machine (scipy issues 22438, 23191)"})
+    rows += [
         {"name": "AL measurements at the stop", "value": main["n"], "unit": "", "target": TARGET_N,
-         "pass": main["n"] <= TARGET_N and main["stopped"].startswith("sigma spread"), "note": note},
+         "pass": main["n"] <= TARGET_N and (main["stopped"] or "").startswith("sigma spread"),
+         "note": f"{note}; stopped: {main['stopped']}"},
         {"name": "hybrid TRUE mean error", "value": main["hybrid"]["mean"], "unit": "mm", "target": TARGET_MEAN_MM,
-         "pass": main["hybrid"]["mean"] <= TARGET_MEAN_MM},
+         "pass": main["hybrid"]["mean"] <= TARGET_MEAN_MM,
+         "note": f"200 held-out targets in the sub-workspace; geometric model alone {main['geometric']['mean']:.3f} / "
+                 f"{main['geometric']['max']:.3f} mm, nominal {main['nominal']['mean']:.3f} / "
+                 f"{main['nominal']['max']:.3f} mm (mean / max)"},
         {"name": "hybrid TRUE max error", "value": main["hybrid"]["max"], "unit": "mm", "target": TARGET_MAX_MM,
          "pass": main["hybrid"]["max"] <= TARGET_MAX_MM},
+        {"name": "hybrid compensation: TRUE mean reached", "value": main["compensated"]["hybrid"]["mean"],
+         "unit": "mm", "target": None, "pass": None,
+         "note": f"the simulated robot commanded hybrid_compensate's q_cmd, vs the nominal pose: max "
+                 f"{main['compensated']['hybrid']['max']:.3f} mm; no compensation "
+                 f"{main['compensated']['none']['mean']:.3f} mm mean"},
     ]
+    if not quick:
+        with one_blas_thread():
+            runs = [main] + [protocol(robot, seed, CONFIGS[MAIN][0], baselines=False) for seed in range(1, 8)]
+        ok = [passes(r) for r in runs]
+        rows.append({"name": f"robot seeds 0-{len(runs) - 1} passing the protocol", "value": sum(ok),
+                     "unit": f"of {len(runs)}", "target": None, "pass": None,
+                     "note": f"{MAIN} setting, robot seed: measurements, TRUE mean / max; " + ", ".join(
+                         f"{r['robot_seed']}: {r['n']} pts {r['hybrid']['mean']:.3f} / {r['hybrid']['max']:.3f} mm "
+                         f"{'pass' if p else 'FAIL'}" for r, p in zip(runs, ok))})
+    return rows
 
 
 def main(argv=None) -> int:
@@ -378,23 +455,32 @@ def main(argv=None) -> int:
     ap.add_argument("--force", action="store_true", help="overwrite --out")
     ap.add_argument("--quick", action="store_true", help="robot seed 0 only, fewer timing repetitions")
     args = ap.parse_args(argv)
+    if args.out:
+        try:
+            check_output(args.out, force=args.force)  # before the minutes of work, not after them
+        except OSError as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
     t0 = time.perf_counter()
     robot = load_robot(ROBOT)
     print("protocol, robot_seed 0 ...", file=sys.stderr, flush=True)
-    main_run = protocol(robot, 0, CONFIGS[MAIN][0], baselines=True)
+    with one_blas_thread():
+        main_run = protocol(robot, 0, CONFIGS[MAIN][0], baselines=True)
     print(f"  {main_run['n']} measurements, hybrid {main_run['hybrid']}, {main_run['seconds']:.0f} s", file=sys.stderr)
     print("timing ...", file=sys.stderr, flush=True)
     timing = time_iteration(robot, reps=3 if args.quick else 7)
+    timing_1 = time_iteration(robot, reps=3 if args.quick else 7, blas_threads=1)
     auto_s = None if args.quick else time_cli_auto()
     sweep = {}
     if not args.quick:
         for cname, (over, _) in CONFIGS.items():
             sweep[cname] = []
             for seed in range(8):
-                r = main_run if (cname == MAIN and seed == 0) else protocol(robot, seed, over, baselines=False)
+                with one_blas_thread():
+                    r = main_run if (cname == MAIN and seed == 0) else protocol(robot, seed, over, baselines=False)
                 sweep[cname].append(r)
                 print(f"  {cname} seed {seed}: n {r['n']}, hybrid {r['hybrid']}", file=sys.stderr, flush=True)
-    text = markdown(main_run, timing, sweep, auto_s, time.perf_counter() - t0, args.quick)
+    text = markdown(main_run, timing, sweep, auto_s, time.perf_counter() - t0, args.quick, timing_1)
     if args.out:
         atomic_write_text(args.out, text, force=args.force)
         print(f"wrote {args.out}", file=sys.stderr)

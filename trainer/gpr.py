@@ -176,7 +176,12 @@ class GPRResidual(ResidualEstimator):
         )
         xs = (q - off) / sc
         ys = (y - y_off) / y_sc
-        with warnings.catch_warnings():
+        from threadpoolctl import threadpool_limits
+
+        # one BLAS thread: the matrices are tiny (tens of points) and SciPy's L-BFGS-B
+        # calls BLAS every step; a multi-threaded OpenBLAS makes that 5-8x slower on a
+        # busy machine (scipy issues #22438, #23191; botorch does the same, PR #2712)
+        with warnings.catch_warnings(), threadpool_limits(1, user_api="blas"):
             # hyper-parameters at a bound (e.g. a joint the residual does not depend
             # on: length scale at its upper bound) are a valid answer, not a failure
             warnings.simplefilter("ignore", ConvergenceWarning)

@@ -31,9 +31,10 @@ Examples:
 BENCHMARKS = {
     "kinematics": ("kinematics.py", "FK, identification Jacobian, IK batch and latency"),
     "identify": ("identify.py", "geometric identification run time"),
-    "planner": ("gpr.py", "active-learning iteration, hybrid-gpr accuracy"),
+    "gpr": ("gpr.py", "active-learning iteration, hybrid-gpr accuracy"),
     "elm": ("elm.py", "ELM accuracy"),
     "bpnn": ("bpnn.py", "BPNN training time and accuracy"),
+    "decomposition": ("decomposition.py", "motion decomposition exactness"),
     "export": ("export.py", "ONNX graph sizes"),
     "compensator": ("compensator.py", "runtime compensator latency and throughput"),
     "replay": ("replay.py", "daemon pipeline over a replayed CAN log"),
@@ -112,11 +113,11 @@ def _fmt(v) -> str:
 
 
 def table(rows: list[dict]) -> str:
-    lines = [f"{'benchmark':<12s} {'measurement':<40s} {'value':>10s} {'target':>12s} {'unit':<8s} result"]
+    lines = [f"{'benchmark':<14s} {'measurement':<40s} {'value':>10s} {'target':>12s} {'unit':<8s} result"]
     for r in rows:
         target = f"{r.get('cmp', '<=')} {_fmt(r['target'])}" if r.get("target") is not None else "-"
         res = "pass" if r.get("pass") else ("FAIL" if r.get("pass") is False else "-")
-        lines.append(f"{r['bench']:<12s} {r['name']:<40s} {_fmt(r['value']):>10s} {target:>12s} {r.get('unit', ''):<8s} {res}")
+        lines.append(f"{r['bench']:<14s} {r['name']:<40s} {_fmt(r['value']):>10s} {target:>12s} {r.get('unit', ''):<8s} {res}")
     return "\n".join(lines)
 
 
