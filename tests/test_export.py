@@ -470,3 +470,19 @@ def test_bpnn_that_cannot_be_inverted_is_refused(kr300, tmp_path):
     with pytest.raises(ModelError, match="not inverted"):
         ex.export_compensator("bpnn", nominal=kr300, residual_spec=spec, out=out)
     assert not out.exists()
+
+
+def test_bpnn_with_a_geometric_stage_is_refused_not_silently_truncated(tmp_path):
+    from runtime.errors import InputError
+    from runtime.robot import load_robot
+    from trainer.export import export_compensator
+
+    robot = load_robot("kuka-kr300-r2500")
+    rng = np.random.default_rng(0)
+    spec = {"kind": "mlp", "x_offset": np.zeros(6), "x_scale": np.ones(6),
+            "layers": [{"W": rng.normal(0, 0.1, (6, 4)), "b": np.zeros(4), "activation": "tanh"},
+                       {"W": rng.normal(0, 1e-4, (4, 6)), "b": np.zeros(6), "activation": "linear"}],
+            "y_offset": np.zeros(6), "y_scale": np.ones(6), "geometric_stage": {"n_iter": 4}}
+    with pytest.raises(InputError, match="geometric stage"):
+        export_compensator("bpnn", nominal=robot, residual_spec=spec, out=tmp_path / "b.onnx")
+    assert not (tmp_path / "b.onnx").exists()

@@ -80,6 +80,12 @@ def check_spec(spec, *, dof: int, n_outputs=None, where: str = "residual_spec") 
     if kind not in SPEC_KINDS:
         raise InputError(f"{where}: 'kind' must be one of {SPEC_KINDS}, got {kind!r}")
     where = f"{where} ({kind})"
+    if "geometric_stage" in spec:
+        # BPNNCompensator(target_model=...) commands q_g + dq(q_g) with q_g from the
+        # geometric compensation; the bpnn graph builds q + dq(q) only, so exporting
+        # such a spec would silently drop the geometric stage
+        raise InputError(f"{where}: a BPNN with a geometric stage (target_model) cannot be exported yet; "
+                         "train it model-free (without target_model)")
     out = {"kind": kind}
     out["x_offset"] = _array(spec, "x_offset", (dof,), where)
     out["x_scale"] = _array(spec, "x_scale", (dof,), where, positive=True)
