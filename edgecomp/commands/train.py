@@ -17,8 +17,13 @@ file the edge box needs (see 'edgecomp compensate', 'edgecomp run').
   --model elm        geometric + extreme-learning-machine residual (elm paper);
                      needs many points (~1000) in the working region.
   --model bpnn       joint-space network q -> dq trained with the IK trick on
-                     measured 6D poses (pose or smr3 data; bpnn paper). The
-                     command for a nominal target q is q + dq(q).
+                     measured 6D poses (pose or smr3; points: orientation held
+                     at nominal) on the nominal model, as in the bpnn paper.
+                     The command for a nominal target q is q + dq(q). It needs
+                     thousands of poses (motion decomposition) and suits robots
+                     whose nominal error is already small; with mm-level
+                     geometric errors the geometric model is usually better
+                     (see bench/bpnn-results.md) — check with --holdout.
 
 The geometry is identified from the same data unless --calib CAL.json (from
 'edgecomp identify') is given. For geometric/gpr/elm the command is found by
@@ -116,6 +121,12 @@ def run(args) -> int:
     if res.holdout:
         for stage, s in res.holdout.items():
             lines.append(f"  holdout  {stage:<9s} {_fmt(s)}")
+        h = res.holdout
+        if "hybrid" in h and h["hybrid"]["mean_mm"] > h["geometric"]["mean_mm"]:
+            msg = (f"the {args.model} model ({h['hybrid']['mean_mm']:.3f} mm mean) is LESS accurate on the held-out data "
+                   f"than the geometric model alone ({h['geometric']['mean_mm']:.3f} mm); consider --model geometric or gpr")
+            lines.append(f"  WARNING: {msg}")
+            res.notes.append(msg)
     lines.append(f"  graph: {info.n_nodes} nodes, {info.size_bytes / 1024:.1f} kB, outputs {', '.join(info.outputs)}, "
                  f"{info.n_iter} compensation steps")
     lines.append(f"wrote {info.path}")
