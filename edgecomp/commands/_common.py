@@ -20,6 +20,7 @@ __all__ = [
     "read_data_arg",
     "emit",
     "progress",
+    "fmt_stats",
 ]
 
 
@@ -102,3 +103,8 @@ def progress(iterable=None, *, total=None, desc="", disable=None):
     except ImportError:  # runtime-only install
         return iterable if iterable is not None else range(total or 0)
     return tqdm(iterable, total=total, desc=desc, disable=disable, leave=False, file=sys.stderr)
+
+
+def fmt_stats(s: dict) -> str:
+    """One line of error statistics (``{"n", "mean_mm", "rms_mm", "max_mm"}``)."""
+    return f"n={s['n']:<5d} mean {s['mean_mm']:8.4f}  rms {s['rms_mm']:8.4f}  max {s['max_mm']:8.4f} mm"

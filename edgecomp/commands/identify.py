@@ -9,6 +9,7 @@ from ._common import (
     add_output_options,
     add_robot_option,
     emit,
+    fmt_stats,
     load_robot_arg,
     read_data_arg,
 )
@@ -102,10 +103,6 @@ def add_arguments(p) -> None:
     add_data_options(p)
 
 
-def _fmt_stats(s: dict) -> str:
-    return f"n={s['n']:<5d} mean {s['mean_mm']:8.4f}  rms {s['rms_mm']:8.4f}  max {s['max_mm']:8.4f} mm"
-
-
 def run(args) -> int:
     from runtime.fileio import check_output
     from trainer.identify import holdout_stats, identify
@@ -164,11 +161,11 @@ def run(args) -> int:
     for p in js["parameters"]:
         if p["status"] != "identified":
             lines.append(f"    {p['name']:<10s} {p['reason']}")
-    lines.append(f"  fit      nominal   {_fmt_stats(cal.fit['nominal'])}")
-    lines.append(f"           geometric {_fmt_stats(cal.fit['geometric'])}")
+    lines.append(f"  fit      nominal   {fmt_stats(cal.fit['nominal'])}")
+    lines.append(f"           geometric {fmt_stats(cal.fit['geometric'])}")
     if cal.holdout:
         for stage, s in cal.holdout.items():
-            lines.append(f"  holdout  {stage:<9s} {_fmt_stats(s)}")
+            lines.append(f"  holdout  {stage:<9s} {fmt_stats(s)}")
     if cal.outliers:
         lines.append(f"  {len(cal.outliers)} outlier(s) (error > {args.outlier_z:g} robust std):")
         for o in cal.outliers:

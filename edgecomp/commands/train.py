@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import sys
 
-from ._common import add_data_options, add_output_options, add_robot_option, emit, load_robot_arg, read_data_arg
+from ._common import add_data_options, add_output_options, add_robot_option, emit, fmt_stats, load_robot_arg, read_data_arg
 
 DESCRIPTION = """\
 Train the compensator and write it as ONE self-contained ONNX file, the only
@@ -90,10 +90,6 @@ def _int(s, name):
         raise InputError(f"{name}: expected an integer or 'auto', got {s!r}") from None
 
 
-def _fmt(s: dict) -> str:
-    return f"n={s['n']:<5d} mean {s['mean_mm']:8.4f}  rms {s['rms_mm']:8.4f}  max {s['max_mm']:8.4f} mm"
-
-
 def run(args) -> int:
     from runtime.fileio import check_output
     from trainer.train import train_compensator
@@ -120,7 +116,7 @@ def run(args) -> int:
     lines += [f"  note: {n}" for n in res.notes]
     if res.holdout:
         for stage, s in res.holdout.items():
-            lines.append(f"  holdout  {stage:<9s} {_fmt(s)}")
+            lines.append(f"  holdout  {stage:<9s} {fmt_stats(s)}")
         h = res.holdout
         if "hybrid" in h and h["hybrid"]["mean_mm"] > h["geometric"]["mean_mm"]:
             msg = (f"the {args.model} model ({h['hybrid']['mean_mm']:.3f} mm mean) is LESS accurate on the held-out data "
