@@ -401,6 +401,33 @@ def main(argv=None) -> int:
     return 0
 
 
+def results(quick: bool = False) -> list[dict]:
+    """Rows for ``edgecomp bench`` (runs this benchmark into a temporary folder)."""
+    with tempfile.TemporaryDirectory() as td:
+        out = Path(td) / "imu-results.md"
+        main(["--out", str(out), "--force"] + (["--quick"] if quick else []))
+        res = json.loads(out.with_suffix(".json").read_text())
+    rows = []
+    for r in res["accuracy"]:
+        h = r["holdout"]
+        label = r["label"].replace("*", "")
+        rows.append({"name": f"held-out RMSE, {label}"[:60], "value": h["rms_mm"], "unit": "mm", "target": None,
+                     "pass": None, "note": "paper: 0.82 mm RMSE / 0.9 mm max (real sensor, its own robot)"})
+        rows.append({"name": f"held-out max, {label}"[:60], "value": h["max_mm"], "unit": "mm", "target": None, "pass": None})
+    for key, name in (("numpy spec (JSON)", "estimator latency p99 (numpy)"), ("ONNX (onnxruntime)", "estimator latency p99 (ONNX)")):
+        v = res["latency"][key]["p99_us"]
+        rows.append({"name": name, "value": v, "unit": "us", "target": 100.0, "pass": v <= 100.0})
+    if "big" in res:
+        b = res["big"]
+        n = b["n"]
+        rows.append({"name": f"training on {n:,} samples", "value": b["seconds_train_total"], "unit": "s",
+                     "target": 600.0 if n >= 1_000_000 else None,
+                     "pass": (b["seconds_train_total"] <= 600.0) if n >= 1_000_000 else None,
+                     "note": "reduced grid (2 configurations) on a subsample, refit on 850,000 windows"})
+        rows.append({"name": "training peak memory", "value": b["peak_rss_mb"], "unit": "MB", "target": None, "pass": None})
+    return rows
+
+
 def _json(o):
     if isinstance(o, np.ndarray):
         return o.tolist()
