@@ -23,13 +23,14 @@ Layout::
     [cycle]   period_s, deadline_s, input_timeout_s
     [safety]  on_fault, max_correction_deg, max_correction_mm, max_slew_deg, ...
     [ik]      seed_deg, max_iter, tol_mm, tol_deg   (Cartesian targets)
-    [imu]     enabled = false          (placeholder until the IMU issue)
+    [imu]     enabled, model (IMU estimator), [imu.trim] (DriftTrimConfig), [imu.monitor] threshold_mm
     [status]  host, port (Prometheus text endpoint), can_period_s
     [log]     level
 """
 
 from __future__ import annotations
 
+import dataclasses
 import ipaddress
 import math
 import tomllib
@@ -43,6 +44,7 @@ from drivers.errors import DriverConfigError
 from drivers.modbus_server import ModbusServerConfig
 
 from .errors import InputError
+from .imu import DriftTrimConfig
 from .robot import RobotModel, load_robot
 
 __all__ = [
@@ -215,9 +217,25 @@ class IkConfig:
 
 @dataclass(frozen=True)
 class ImuConfig:
-    """Placeholder for the IMU trim (issue "IMU TCP position estimate"): must be disabled."""
+    """The IMU monitor and drift trim (docs/imu.md, docs/daemon.md).
+
+    Attributes
+    ----------
+    enabled : bool
+        Route the IMU frames (IDs 0x130-0x13F on the source bus) to the
+        estimator, run the monitor and the drift trim. False (default): the
+        IMU frames are ``UNKNOWN_ID`` like any other foreign frame.
+    model_path : Path or None
+        The IMU estimator file (``.json`` or ``.onnx``); required when enabled.
+    trim : DriftTrimConfig
+        ``[imu.trim]``; the trim is applied only with ``imu.trim.enabled``
+        (the monitor runs whenever ``imu.enabled``). ``[imu.monitor]
+        threshold_mm`` is stored as ``trim.monitor_threshold_mm``.
+    """
 
     enabled: bool = False
+    model_path: Path | None = None
+    trim: DriftTrimConfig = field(default_factory=DriftTrimConfig)
 
 
 @dataclass(frozen=True)
@@ -501,13 +519,32 @@ def _ik(ctx: _Ctx, data: Mapping, robot: RobotModel) -> IkConfig:
     )
 
 
-def _imu(ctx: _Ctx, data: Mapping) -> ImuConfig:
-    t = ctx.table(data, "imu", {"enabled"})
+def _imu(ctx: _Ctx, data: Mapping, base: Path, source) -> ImuConfig:
+    t = ctx.table(data, "imu", {"enabled", "model", "trim", "monitor"})
     enabled = ctx.boolean(t, "enabled", "imu", False)
-    if enabled:
-        ctx.fail("imu.enabled", "the IMU trim is not implemented yet (issue \"IMU TCP position "
-                 "estimate\"); set enabled = false")
-    return ImuConfig(enabled=False)
+    if enabled and not isinstance(source, CanEndpoint):
+        ctx.fail("imu.enabled", "needs a CAN source (the IMU frames come on the source bus)")
+    model = ctx.string(t, "model", "imu", None)
+    if enabled and model is None:
+        ctx.fail("imu.model", "required when imu.enabled = true: path of the IMU estimator (.json or .onnx)")
+    trim_t = t.get("trim", {})
+    if not isinstance(trim_t, Mapping):
+        ctx.fail("imu.trim", f"expected a table, got {trim_t!r}")
+    trim_t = dict(trim_t)
+    mon = t.get("monitor", {})
+    if not isinstance(mon, Mapping):
+        ctx.fail("imu.monitor", f"expected a table, got {mon!r}")
+    ctx.known(mon, {"threshold_mm"}, "imu.monitor")
+    try:
+        trim = DriftTrimConfig.from_mapping(trim_t, where="imu.trim")
+    except InputError as exc:
+        raise ConfigError(f"{ctx.where}: {exc}") from None
+    if "threshold_mm" in mon:
+        if "monitor_threshold_mm" in trim_t:
+            ctx.fail("imu.monitor.threshold_mm", "also given as imu.trim.monitor_threshold_mm; give one")
+        thr = ctx.number(mon, "threshold_mm", "imu.monitor", None, nonnegative=True, what="[mm]")
+        trim = dataclasses.replace(trim, monitor_threshold_mm=thr)
+    return ImuConfig(enabled=enabled, model_path=_resolve(base, model) if model is not None else None, trim=trim)
 
 
 def _status(ctx: _Ctx, data: Mapping) -> StatusConfig:
@@ -601,7 +638,7 @@ def parse_config(data: Mapping, *, path: str | Path = "<config>", base_dir: str 
         cycle=_cycle(ctx, data),
         safety=_safety(ctx, data, robot),
         ik=_ik(ctx, data, robot),
-        imu=_imu(ctx, data),
+        imu=_imu(ctx, data, base, source),
         status=_status(ctx, data),
         log=LogConfig(level=ctx.string(log, "level", "log", "info", choices=_LOG_LEVELS)),
     )

@@ -21,6 +21,15 @@ non-blocking:
   counted;
 * the Prometheus page (``/metrics`` on localhost) refreshed for the HTTP thread.
 
+With ``[imu] enabled = true`` the source-bus frames with IDs 0x130-0x13F go to
+an :class:`drivers.imu_frames.ImuFrameAssembler` instead of the pipeline;
+every complete sample is fed to the :class:`runtime.imu.DriftTrim`
+(``update``), which is the pipeline's trim hook (``trim`` per command). IMU
+frames the assembler drops are counted under their ``DropReason`` in the
+pipeline's totals (like receive-queue overflow); the trim state and alarm are
+in the status text and on the Prometheus page (``edgecomp_imu_trim_*``).
+Disabled, IMU frames are ``UNKNOWN_ID`` like any other foreign frame.
+
 Other threads: python-can's Notifier and the bus supervisor
 (:class:`drivers.can_bus.CanBus`: bounded queue, reconnect with back-off),
 the Modbus server's asyncio loop, the HTTP server, the JSON log writer and
@@ -46,6 +55,7 @@ from typing import Callable
 
 from drivers.can_bus import CanBus
 from drivers.errors import TransportError
+from drivers.imu_frames import ImuFrameAssembler
 from drivers.messages import DropReason, FaultCode, State
 from drivers.modbus_server import ModbusTargetServer
 
@@ -56,7 +66,9 @@ from .pipeline import latency_percentiles, pipeline_from_config
 from .sdnotify import SdNotify, watchdog_interval_s
 from .sinks import CanCommandSink, ModbusCommandSink, StatusPager
 
-__all__ = ["Daemon", "load_compensator"]
+__all__ = ["Daemon", "load_compensator", "load_imu_estimator"]
+
+_IMU_ID_LO, _IMU_ID_HI = 0x130, 0x13F  # the IMU frames' ID range (drivers/imu_frames.py)
 
 _WAIT_S = 0.002  # longest wait for input before housekeeping
 _METRICS_PERIOD_S = 0.1
@@ -73,6 +85,13 @@ def load_compensator(path, *, robot):
     from .compensator import Compensator
 
     return Compensator.load(path, robot=robot, selftest=True)
+
+
+def load_imu_estimator(path):
+    """Load (and, for ONNX, self-test) the IMU estimator (the default ``imu_loader``)."""
+    from .imu import load_estimator
+
+    return load_estimator(path)
 
 
 class Daemon:
@@ -92,12 +111,19 @@ class Daemon:
         Default: JSON lines on stdout at the config's level.
     clock : callable() -> float
         The clock of frame timestamps (python-can's ``time.time``).
+    imu_loader : callable(path) -> estimator, optional
+        Loads the IMU estimator when ``imu.enabled``; default
+        :func:`load_imu_estimator`. Raises on failure.
     """
 
     def __init__(self, config: DaemonConfig, *, loader: Callable | None = None, bus_factory=None,
                  notify: SdNotify | None = None, log: JsonLog | None = None,
-                 clock: Callable[[], float] = time.time):
+                 clock: Callable[[], float] = time.time, imu_loader: Callable | None = None):
         self.config = config
+        self._imu_loader = imu_loader or load_imu_estimator
+        self.imu_trim = None  # runtime.imu.DriftTrim when imu.enabled
+        self._imu_asm: ImuFrameAssembler | None = None
+        self.imu_errors = 0
         self._loader = loader or load_compensator
         self._bus_factory = bus_factory
         self.notify = notify if notify is not None else SdNotify()
@@ -142,7 +168,8 @@ class Daemon:
         Raises
         ------
         runtime.errors.ModelError
-            The model cannot be loaded (nothing else is started).
+            The model or (``imu.enabled``) the IMU estimator cannot be
+            loaded (nothing else is started).
         drivers.errors.TransportError
             A Modbus server cannot listen. (A CAN bus that cannot be opened
             is not an error: it is retried with back-off, and the daemon is
@@ -156,13 +183,15 @@ class Daemon:
         except Exception as exc:
             self.log.error("model_load_failed", model=str(cfg.model_path), error=str(exc))
             raise
+        if cfg.imu.enabled:
+            self._start_imu()
         try:
             self._open_transports()
         except Exception:
             self._close_transports()
             raise
         self.pipeline = pipeline_from_config(cfg, self.compensator, self.sink, live=True, clock=self._clock,
-                                             on_event=self._on_event)
+                                             on_event=self._on_event, trim=self.imu_trim)
         if isinstance(self.sink, ModbusCommandSink):
             p = self.pipeline
             self.sink.status = lambda: (p.envelope.state, self._active_fault(p.envelope.active_fault),
@@ -182,7 +211,7 @@ class Daemon:
         self._next_status_text = now + _STATUS_TEXT_PERIOD_S
         self._next_summary = now + _SUMMARY_PERIOD_S
         self._loop_t = now
-        self._seen = {"overflow": {}, "bus_errors": {}, "rejected": {}, "qoverflow": {}}
+        self._seen = {"overflow": {}, "bus_errors": {}, "rejected": {}, "qoverflow": {}, "imu": {}}
         self._targets_seen = 0
         self._last_target_t = None
         self._input_timed_out = False
@@ -211,6 +240,37 @@ class Daemon:
         self.log.info("ready", status=status, metrics=self.metrics.url if self.metrics else None,
                       watchdog_s=self._wd_interval, model=self._model_info(),
                       modbus_port=self.server.port if self.server else None)
+
+    def _start_imu(self) -> None:
+        import numpy as np
+
+        from .imu import DriftTrim
+
+        cfg = self.config
+        try:
+            est = self._imu_loader(cfg.imu.model_path)
+        except Exception as exc:
+            self.log.error("imu_load_failed", model=str(cfg.imu.model_path), error=str(exc))
+            raise
+        # the estimator's frame is the robot base (docs/imu.md), like the Cartesian targets
+        robot = dataclasses.replace(cfg.robot, T_world_base=np.eye(4))
+        self.imu_trim = DriftTrim(robot, est, cfg.imu.trim)
+        src = cfg.source
+        self._imu_asm = ImuFrameAssembler(timeout_s=src.assembly_timeout_s, max_counter_delta=src.max_counter_delta,
+                                          resync_after_s=src.resync_after_s)  # the source's frame rules
+        self.log.info("imu_loaded", model=str(cfg.imu.model_path), window=getattr(est, "window", None),
+                      trim_enabled=cfg.imu.trim.enabled, max_trim_mm=cfg.imu.trim.max_trim_mm)
+
+    def _feed_imu(self, msg) -> None:
+        r = self._imu_asm.feed(msg.arbitration_id, msg.data, msg.timestamp)
+        if r is None or r.__class__ is DropReason:
+            return  # drops are counted in the housekeeping
+        try:
+            self.imu_trim.update(r.features, r.timestamp)
+        except Exception as exc:  # noqa: BLE001 - the trim must never stop the loop
+            self.imu_errors += 1
+            if self.imu_errors == 1:
+                self.log.error("imu_update_failed", error=repr(exc))
 
     def _open_transports(self) -> None:
         cfg = self.config
@@ -305,9 +365,14 @@ class Daemon:
         p = self.pipeline
         n = 0
         if self.src_bus is not None:
+            imu = self._imu_asm
             msg = self.src_bus.recv(timeout_s)
             while msg is not None:
-                p.feed_frame(msg)
+                if (imu is not None and _IMU_ID_LO <= msg.arbitration_id <= _IMU_ID_HI and not msg.is_extended_id
+                        and not msg.is_error_frame and not msg.is_remote_frame):
+                    self._feed_imu(msg)
+                else:
+                    p.feed_frame(msg)
                 n += 1
                 if n >= 256:
                     break
@@ -337,6 +402,12 @@ class Daemon:
         p = self.pipeline
         now = self._clock()
         p.poll(now)
+        if self._imu_asm is not None:  # IMU frames dropped: in the totals under their reason
+            self._imu_asm.poll(now)
+            for reason, v in self._imu_asm.drop_counts.items():
+                d = self._delta("imu", reason, v)
+                if d:
+                    p.count_external(reason, d)
         # inputs lost or refused before the pipeline saw them; bus errors
         for name, bus in self._buses.items():
             c = bus.counters()
@@ -482,7 +553,16 @@ class Daemon:
                 "unsent": {k: v for k, v in s.unsent.items() if v},
                 "faults": {c.name: v for c, v in s.faults.items() if v},
                 "commands_out": s.commands_out, "latency_p50_us": s.latency_p50_us,
-                "latency_p99_us": s.latency_p99_us}
+                "latency_p99_us": s.latency_p99_us, **self._imu_summary()}
+
+    def _imu_summary(self) -> dict:
+        tr = self.imu_trim
+        if tr is None:
+            return {}
+        u = tr.trim_m
+        return {"imu": {"trim_state": tr.state.name, "alarm": tr.alarm, "trim_mm": float((u @ u) ** 0.5) * 1e3,
+                        "alarms": tr.alarm_count, "faults": {f.name: v for f, v in tr.faults.items() if v},
+                        "samples": self._imu_asm.samples_out, "monitor_over": tr.monitor.count_over}}
 
     def _status_text(self) -> str:
         p = self.pipeline
@@ -491,6 +571,8 @@ class Daemon:
         text = f"{s.state.name.lower()}: {s.commands_out} commands, {s.frames_dropped} frames dropped"
         if fault != FaultCode.NONE:
             text += f", fault {fault.name}"
+        if self.imu_trim is not None:
+            text += f", imu trim {self.imu_trim.state.name.lower()}" + (" (alarm)" if self.imu_trim.alarm else "")
         if not self.healthy() and self._started:
             text += " (unhealthy)"
         return text
@@ -507,7 +589,16 @@ class Daemon:
         self._snapshot = (self._reported(p.stats(latency=False)), p.latency_samples(),
                           {name: b.counters() for name, b in self._buses.items()}, modbus,
                           dict(self.reloads), self._model_info(), self.healthy() if self._started else False,
-                          {"log_dropped": self.log.dropped, "notify_errors": self.notify.errors})
+                          {"log_dropped": self.log.dropped, "notify_errors": self.notify.errors,
+                           **self._imu_gauges()})
+
+    def _imu_gauges(self) -> dict:
+        tr = self.imu_trim
+        if tr is None:
+            return {}
+        u = tr.trim_m
+        return {"imu_trim_state": int(tr.state), "imu_trim_alarm": int(tr.alarm),
+                "imu_trim_mm": float((u @ u) ** 0.5) * 1e3}
 
     def metrics_text(self) -> str:
         """The Prometheus page of the last snapshot (rendered by the caller's thread)."""

@@ -77,7 +77,7 @@ def test_per_joint_lists():
     ({"safety": {"ramp_in": "yes"}}, "safety.ramp_in", "true or false"),
     ({"cycle": {"deadline_s": 0}}, "cycle.deadline_s", "positive"),
     ({"cycle": {"period_s": 0.004, "input_timeout_s": 0.001}}, "cycle.input_timeout_s", "at least"),
-    ({"imu": {"enabled": True}}, "imu.enabled", "not implemented"),
+    ({"imu": {"enabled": True}}, "imu.model", "required when imu.enabled"),
     ({"ik": {"seed_deg": [0, 0, 0, 0, 0, 0]}}, "ik.seed_deg[1]", "outside the joint limits"),
     ({"status": {"host": "0.0.0.0x"}}, "status.host", "IP address"),
     ({"log": {"level": "loud"}}, "log.level", "expected one of"),

@@ -1,4 +1,4 @@
-"""``edgecomp train``: tracker data -> one ONNX compensator file."""
+"""``edgecomp train``: tracker data -> one ONNX compensator file (``--model imu``: IMU data -> IMU estimator)."""
 
 from __future__ import annotations
 
@@ -24,6 +24,13 @@ file the edge box needs (see 'edgecomp compensate', 'edgecomp run').
                      whose nominal error is already small; with mm-level
                      geometric errors the geometric model is usually better
                      (see bench/bpnn-results.md) — check with --holdout.
+  --model imu        the IMU TCP-position estimator (imu paper; docs/imu.md)
+                     from an IMU recording ('edgecomp simulate --kind imu'):
+                     an MLP on feature windows, grid search with time-series
+                     cross-validation, the last part in time held out.
+                     --out E.json (estimator file) or E.onnx (with E.json
+                     beside it), used by the daemon's [imu] model. --robot
+                     must match the robot the CSV header comment names.
 
 The geometry is identified from the same data unless --calib CAL.json (from
 'edgecomp identify') is given. For geometric/gpr/elm the command is found by
@@ -39,13 +46,15 @@ Examples:
   edgecomp train --robot kuka-kr300-r2500 --data cell.csv --calib cal.json \\
       --model elm --holdout check.csv --out comp.onnx
   edgecomp train --robot kuka-kr300-r2500 --data poses.csv --model bpnn --out comp.onnx
+  edgecomp train --robot kuka-kr300-r2500 --data imu.csv --model imu --out imu.onnx
 """
 
 
 def add_arguments(p) -> None:
     add_robot_option(p)
     p.add_argument("--data", required=True, metavar="D.csv", help="measurements (tracker export)")
-    p.add_argument("--model", required=True, choices=("geometric", "gpr", "elm", "bpnn"), help="compensator kind")
+    p.add_argument("--model", required=True, choices=("geometric", "gpr", "elm", "bpnn", "imu"),
+                   help="compensator kind, or imu (the IMU estimator)")
     add_output_options(p, out_help="compensator M.onnx")
     p.add_argument("--calib", metavar="CAL.json", help="use this identified geometry instead of identifying from --data")
     p.add_argument("--holdout", metavar="H.csv", help="held-out measurements to report errors on (not used for fitting)")
@@ -59,6 +68,16 @@ def add_arguments(p) -> None:
                    help="elm: hidden nodes, an integer or 'auto' (chosen by validation, default); "
                         "bpnn: hidden layer sizes, comma separated (default 30,15)")
     g.add_argument("--activation", default=None, choices=("sigmoid", "rbf"), help="elm: hidden node type (default sigmoid)")
+    g = p.add_argument_group("imu model options")
+    g.add_argument("--window", type=int, default=4, metavar="W", help="imu: frames per input window (default 4)")
+    g.add_argument("--stride", type=int, default=5, metavar="S", help="imu: frames between window frames (default 5)")
+    g.add_argument("--epochs", type=int, default=30, metavar="N", help="imu: epochs of the final fit (default 30)")
+    g.add_argument("--cv-epochs", type=int, default=8, metavar="N", help="imu: epochs per grid point and fold (default 8)")
+    g.add_argument("--holdout-fraction", type=float, default=0.15, metavar="F",
+                   help="imu: last fraction in time held out (default 0.15)")
+    g.add_argument("--grid", default=None, metavar="JSON",
+                   help='imu: the search grid, e.g. \'{"hidden_layers": [1], "width": [16, 32]}\' '
+                        "(missing keys: the default values; {} : no search)")
     add_data_options(p)
 
 
@@ -90,7 +109,62 @@ def _int(s, name):
         raise InputError(f"{name}: expected an integer or 'auto', got {s!r}") from None
 
 
+def _csv_robot(path) -> str | None:
+    """The robot named in the leading comment of an IMU CSV ('... robot NAME, ...'), or None."""
+    import re
+
+    try:
+        with open(path, encoding="utf-8-sig") as f:
+            for line in f:
+                if not line.startswith("#"):
+                    return None
+                m = re.search(r"\brobot ([A-Za-z0-9_.\-]+)", line)
+                if m:
+                    return m.group(1)
+    except (OSError, UnicodeDecodeError):
+        return None  # train_imu reports the unreadable file
+    return None
+
+
+def _run_imu(args) -> int:
+    import json
+
+    from runtime.errors import InputError
+    from trainer.imu import train_imu
+
+    robot = load_robot_arg(args)
+    named = _csv_robot(args.data)
+    if named is not None and named != robot.name:
+        raise InputError(f"{args.data}: line 1: the recording is of robot {named!r}, --robot is {robot.name!r}")
+    grid = None
+    if args.grid is not None:
+        try:
+            grid = json.loads(args.grid)
+        except json.JSONDecodeError as e:
+            raise InputError(f"--grid: not JSON ({e})") from None
+        if not isinstance(grid, dict) or not all(isinstance(v, list) and v for v in grid.values()):
+            raise InputError(f"--grid: expected an object of non-empty lists, got {args.grid!r}")
+    for name in ("window", "stride", "epochs", "cv_epochs"):
+        if getattr(args, name) < 1:
+            raise InputError(f"--{name.replace('_', '-')}: must be >= 1, got {getattr(args, name)}")
+    if not 0.0 < args.holdout_fraction < 1.0:
+        raise InputError(f"--holdout-fraction: must be in (0, 1), got {args.holdout_fraction}")
+    res = train_imu(args.data, args.out, force=args.force, holdout_fraction=args.holdout_fraction,
+                    window=args.window, stride=args.stride, grid=grid, cv_epochs=args.cv_epochs,
+                    epochs=args.epochs, random_state=args.seed, robot=robot.name,
+                    log=lambda m: print(f"==> {m}", file=sys.stderr, flush=True))
+    h = res["holdout"]
+    lines = [f"{robot.name}: imu estimator from {res['n']} samples ({args.data}), best {res['best']}",
+             f"  holdout  RMSE {h['rms_mm']:.3f} mm, max {h['max_mm']:.3f} mm over {h['n']} samples "
+             f"(paper: 0.82 mm RMSE, 0.9 mm max)",
+             f"wrote {res['out']}"]
+    emit(args, {"kind": "imu", **res}, "\n".join(lines))
+    return 0
+
+
 def run(args) -> int:
+    if args.model == "imu":
+        return _run_imu(args)
     from runtime.fileio import check_output
     from trainer.train import train_compensator
 
