@@ -5,11 +5,12 @@ A reader never sees a half-written file, and a failed run leaves no output.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import tempfile
 from pathlib import Path
 
-__all__ = ["OutputExistsError", "check_output", "atomic_write_bytes", "atomic_write_text"]
+__all__ = ["OutputExistsError", "check_output", "atomic_writer", "atomic_write_bytes", "atomic_write_text"]
 
 
 class OutputExistsError(FileExistsError):
@@ -35,18 +36,21 @@ def _umask() -> int:
     return mask
 
 
-def atomic_write_bytes(path: str | Path, data: bytes, *, force: bool = False) -> Path:
-    """Write ``data`` to ``path`` atomically (temp file + fsync + rename).
+@contextlib.contextmanager
+def atomic_writer(path: str | Path, *, force: bool = False, text: bool = False):
+    """Write a file atomically while streaming into it: ``with atomic_writer(p) as f: ...``.
 
-    The file gets the permissions a plain ``open(path, "w")`` would give
-    (0666 minus the umask), not the 0600 of the temporary file.
+    The data go to a temporary file beside ``path`` (same permissions a plain
+    ``open(path, "w")`` would give: 0666 minus the umask), fsynced and renamed
+    over ``path`` when the block ends without an exception; on an exception the
+    temporary file is removed and ``path`` is untouched.
     """
     path = check_output(path, force=force)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent or ".")
     try:
         os.fchmod(fd, 0o666 & ~_umask())
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
+        with (os.fdopen(fd, "w", encoding="utf-8", newline="\n") if text else os.fdopen(fd, "wb")) as f:
+            yield f
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
@@ -56,7 +60,13 @@ def atomic_write_bytes(path: str | Path, data: bytes, *, force: bool = False) ->
         except FileNotFoundError:
             pass
         raise
-    return path
+
+
+def atomic_write_bytes(path: str | Path, data: bytes, *, force: bool = False) -> Path:
+    """Write ``data`` to ``path`` atomically (temp file + fsync + rename)."""
+    with atomic_writer(path, force=force) as f:
+        f.write(data)
+    return Path(path)
 
 
 def atomic_write_text(path: str | Path, text: str, *, force: bool = False) -> Path:

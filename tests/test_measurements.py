@@ -692,3 +692,21 @@ def test_atomic_outputs_get_normal_permissions(tmp_path):
     finally:
         os.umask(old)
     assert (p.stat().st_mode & 0o777) == 0o644
+
+
+def test_atomic_writer_leaves_nothing_on_failure(tmp_path):
+    import pytest as _pytest
+
+    from runtime.fileio import atomic_writer
+
+    target = tmp_path / "big.csv"
+    target.write_text("old\n")
+    with _pytest.raises(RuntimeError):
+        with atomic_writer(target, force=True, text=True) as f:
+            f.write("half a file")
+            raise RuntimeError("interrupted")
+    assert target.read_text() == "old\n"
+    assert [p.name for p in tmp_path.iterdir()] == ["big.csv"]  # no temporary file left
+    with atomic_writer(target, force=True, text=True) as f:
+        f.write("new\n")
+    assert target.read_text() == "new\n"

@@ -72,15 +72,13 @@ sensor share them.
 from __future__ import annotations
 
 import math
-import os
-import tempfile
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
 
 import numpy as np
 
 from runtime.errors import InputError
-from runtime.fileio import check_output
+from runtime.fileio import atomic_writer, check_output
 from runtime.ik import ik
 from runtime.imu import FEATURE_NAMES, N_FEATURES
 from runtime.kinematics import fk_point, fk_tool
@@ -796,25 +794,14 @@ def write_imu_csv(path, data: ImuData, *, force: bool = False, comment: str | No
     """
     path = check_output(path, force=force)
     fmt = ",".join(_formats(data.noise.quantize))
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent or ".")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="\n") as f:
-            for line in (comment or "").splitlines():
-                f.write(f"# {line}\n")
-            f.write(",".join(CSV_COLUMNS) + "\n")
-            for a in range(0, len(data), chunk_rows):
-                b = min(a + chunk_rows, len(data))
-                block = np.concatenate([data.t_s[a:b, None], data.features[a:b], data.p_true[a:b]], axis=1) * _FACTORS
-                np.savetxt(f, block, fmt=fmt, delimiter=",")
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
+    with atomic_writer(path, force=force, text=True) as f:
+        for line in (comment or "").splitlines():
+            f.write(f"# {line}\n")
+        f.write(",".join(CSV_COLUMNS) + "\n")
+        for a in range(0, len(data), chunk_rows):
+            b = min(a + chunk_rows, len(data))
+            block = np.concatenate([data.t_s[a:b, None], data.features[a:b], data.p_true[a:b]], axis=1) * _FACTORS
+            np.savetxt(f, block, fmt=fmt, delimiter=",")
     return path
 
 
