@@ -63,6 +63,37 @@ def test_cli_train_json_and_no_overwrite(files, capsys):
     assert "exists" in capsys.readouterr().err
 
 
+def test_cli_train_bpnn_on_identified_geometry(tmp_path, capsys):
+    """``train --model bpnn``: identified geometry + BPNN; the held-out hybrid is not worse than geometric."""
+    import json
+
+    from trainer.bpnn import BPNNCompensator
+
+    robot = load_robot(ROBOT)
+    sim = SimulatedRobot(robot, SimConfig())
+    rng = np.random.default_rng(23)
+    q = sim.sample_joints(150, rng=rng)
+    write_measurements(tmp_path / "poses.csv", sim.measure(q, "pose", rng=rng), force=True)
+    qh = sim.sample_joints(100, rng=rng)
+    write_measurements(tmp_path / "hold.csv", Measurements(kind="point", q=qh, p=sim.true_point(qh), source="hold"),
+                       force=True)
+    out = tmp_path / "b.onnx"
+    assert main(["train", "--robot", ROBOT, "--data", str(tmp_path / "poses.csv"), "--model", "bpnn",
+                 "--holdout", str(tmp_path / "hold.csv"), "--out", str(out), "--json"]) == 0
+    h = json.loads(capsys.readouterr().out)["holdout"]
+    assert h["geometric"]["mean_mm"] < 0.5 * h["nominal"]["mean_mm"]
+    assert h["hybrid"]["mean_mm"] <= 1.10 * h["geometric"]["mean_mm"]
+    comp = Compensator.load(out, robot=robot)
+    assert comp.kind == "bpnn"
+    assert json.loads(comp.metadata["edgecomp.geometric_stage"])["n_iter"] == comp.n_iter > 0
+    # the file's command is BPNNCompensator.command on the identified model (same training, same seed)
+    res = train_compensator(robot, _read(tmp_path / "poses.csv", robot), "bpnn")
+    est = res.estimator
+    assert isinstance(est, BPNNCompensator) and est.target_model is robot and est.robot is res.calibration.robot
+    qt = sim.sample_joints(50, rng=np.random.default_rng(2))
+    np.testing.assert_allclose(comp.compensate(qt), est.command(qt), atol=1e-9)
+
+
 def _read(path, robot):
     from runtime.measurements import read_measurements
 

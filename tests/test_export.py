@@ -472,17 +472,85 @@ def test_bpnn_that_cannot_be_inverted_is_refused(kr300, tmp_path):
     assert not out.exists()
 
 
-def test_bpnn_with_a_geometric_stage_is_refused_not_silently_truncated(tmp_path):
-    from runtime.errors import InputError
-    from runtime.robot import load_robot
-    from trainer.export import export_compensator
+@pytest.mark.parametrize("position_only,n_geo", [(True, 4), (False, 5)])
+def test_bpnn_on_identified_geometry_parity_and_round_trip(kr300, tmp_path, position_only, n_geo):
+    """BPNNCompensator(identified, target_model=nominal): q_cmd = q_g + Δq(q_g), p on the identified model.
 
-    robot = load_robot("kuka-kr300-r2500")
-    rng = np.random.default_rng(0)
-    spec = {"kind": "mlp", "x_offset": np.zeros(6), "x_scale": np.ones(6),
-            "layers": [{"W": rng.normal(0, 0.1, (6, 4)), "b": np.zeros(4), "activation": "tanh"},
-                       {"W": rng.normal(0, 1e-4, (4, 6)), "b": np.zeros(6), "activation": "linear"}],
-            "y_offset": np.zeros(6), "y_scale": np.ones(6), "geometric_stage": {"n_iter": 4}}
+    Held to the Python reference, to BPNNCompensator.command (torch forward pass
+    + hybrid_compensate) and to a round trip: commanding q_cmd(q) reaches the
+    nominal position of q wherever the geometric stage converged.
+    """
+    from trainer.bpnn import BPNNCompensator
+    from trainer.compensation import hybrid_compensate
+
+    rng = np.random.default_rng(21)
+    model = perturbed(kr300, rng)
+    spec = mlp_spec(kr300, rng, amp=2e-4)
+    spec["geometric_stage"] = {"n_iter": n_geo, "position_only": position_only}
+    path = tmp_path / "bg.onnx"
+    info = ex.export_compensator("bpnn", nominal=kr300, model=model, residual_spec=spec, out=path)
+    assert info.n_iter == n_geo and info.metadata["edgecomp.n_iter"] == str(n_geo)
+    assert json.loads(info.metadata["edgecomp.geometric_stage"])["n_iter"] == n_geo
+    q = in_limits(kr300, 2500, seed=12)
+    got = run(path, q)
+    ref = ex.reference_outputs("bpnn", q, nominal=kr300, model=model, residual_spec=spec,
+                               inverse_iter=info.inverse_iter)
+    geo = hybrid_compensate(model, q, target_model=kr300, n_iter=n_geo, position_only=position_only)
+    ok = geo.converged  # full pose: near the wrist singularity the chord iteration contracts slowly
+    assert ok.mean() >= (0.99 if position_only else 0.9)
+    # an independent evaluation: q_g from hybrid_compensate, Δq from the interfaces note's formula
+    assert np.abs(ref["q_cmd"] - (geo.q_cmd + oracle(spec, geo.q_cmd)[0])).max() < 1e-12
+    assert np.abs(got["q_cmd"] - ref["q_cmd"])[ok].max() <= 1e-9
+    cmd = BPNNCompensator.from_spec(spec, robot=model, target_model=kr300).command(q)
+    assert np.abs(got["q_cmd"] - cmd)[ok].max() <= 1e-9
+    for name in ("p", "dp"):
+        assert np.abs(got[name] - ref[name]).max() <= 1e-9, name
+    # p is the identified model's position at q_m with q_m + Δq(q_m) = q
+    qm = q.copy()
+    for _ in range(30):
+        qm = q - oracle(spec, qm)[0]
+    assert np.abs(got["p"] - fk_point(model, qm)).max() < 1e-10
+    assert np.abs(got["dp"] - (fk_point(model, qm) - fk_point(kr300, q))).max() < 1e-10
+    # round trip: where the geometric stage converged (< 1 µm), p(q_cmd(q)) is the nominal position of q
+    p = run(path, got["q_cmd"])["p"]
+    err = np.linalg.norm(p - fk_point(kr300, q), axis=1)
+    assert err[ok].max() < 1.01e-6 and np.median(err) < 1e-9
+    # the model-free graph would be millimetres off here (the test can fail)
+    assert np.median(np.linalg.norm(fk_point(kr300, q + oracle(spec, q)[0]) - fk_point(model, q), axis=1)) > 1e-4
+    assert not np.allclose(got["q_cmd"], q + oracle(spec, q)[0], atol=1e-6)
+
+
+def test_bpnn_geometric_stage_from_a_calibration_and_refusals(kr300, tmp_path):
+    from runtime.compensator import Compensator
+
+    rng = np.random.default_rng(5)
+    cal = _tracker_calibration(kr300, rng)
+    spec = mlp_spec(kr300, rng, amp=2e-4)
+    spec["geometric_stage"] = {"n_iter": 4, "position_only": True}
+    path = tmp_path / "c.onnx"
+    ex.export_compensator("bpnn", nominal=kr300, calibration=cal, residual_spec=spec, out=path)
+    q = in_limits(kr300, 300, seed=3)
+    ref = ex.reference_outputs("bpnn", q, nominal=kr300, calibration=cal, residual_spec=spec)
+    same = ex.reference_outputs("bpnn", q, nominal=kr300, model=cal.robot, residual_spec=spec)
+    for name in ("q_cmd", "p", "dp"):
+        np.testing.assert_array_equal(ref[name], same[name])
+    comp = Compensator.load(path, robot=kr300)
+    assert comp.kind == "bpnn"
+    # no identified model: refused, naming the key, nothing written
+    out = tmp_path / "x.onnx"
+    with pytest.raises(InputError, match="geometric_stage"):
+        ex.export_compensator("bpnn", nominal=kr300, residual_spec=spec, out=out)
+    with pytest.raises(InputError, match="geometric_stage"):
+        ex.reference_outputs("bpnn", q, nominal=kr300, residual_spec=spec)
+    bad = dict(spec, geometric_stage={"n_iter": -1, "position_only": True})
+    with pytest.raises(InputError, match="n_iter"):
+        ex.export_compensator("bpnn", nominal=kr300, model=cal.robot, residual_spec=bad, out=out)
+    bad = dict(spec, geometric_stage={"n_iter": 4, "position_only": "yes"})
+    with pytest.raises(InputError, match="position_only"):
+        ex.export_compensator("bpnn", nominal=kr300, model=cal.robot, residual_spec=bad, out=out)
+    with pytest.raises(InputError, match="n_iter"):
+        ex.export_compensator("bpnn", nominal=kr300, model=cal.robot, residual_spec=spec, n_iter=2, out=out)
+    g = dict(gpr_spec(kr300, rng), geometric_stage={"n_iter": 4, "position_only": True})
     with pytest.raises(InputError, match="geometric stage"):
-        export_compensator("bpnn", nominal=robot, residual_spec=spec, out=tmp_path / "b.onnx")
-    assert not (tmp_path / "b.onnx").exists()
+        ex.export_compensator("gpr", nominal=kr300, model=cal.robot, residual_spec=g, out=out)
+    assert not out.exists()

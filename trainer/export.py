@@ -15,6 +15,11 @@ gpr / elm     as geometric, the model being identified model + residual (the
 bpnn          ``q_cmd = q + Δq(q)`` (the ``mlp`` spec); ``p = fk_point(nominal, q_m)``
               with ``q_m + Δq(q_m) = q`` solved by ``inverse_iter`` unrolled
               fixed-point steps ``q_m ← q − Δq(q_m)`` from ``q_m = q``; ``dp``.
+              With a ``geometric_stage`` in the spec (BPNN trained on the
+              identified geometry; needs ``calibration`` or ``model``):
+              ``q_g`` = chord-Newton on the identified model (the stage's
+              ``n_iter`` / ``position_only`` / ``damping``), ``q_cmd = q_g +
+              Δq(q_g)``; ``p = fk_point(identified, q_m)``.
 ============  =====================================================================
 
 Outputs: ``q_cmd`` ``[N, dof]`` rad; ``p`` ``[N, 3]`` m, the position the robot
@@ -47,8 +52,10 @@ key                        value
 ``edgecomp.created``       ISO 8601 UTC, ``2026-12-12T15:30:00Z``
 ``edgecomp.dof``           joint count (the width of ``q``)
 ``edgecomp.outputs``       JSON list of the graph's output names, e.g. ``["q_cmd", "p", "dp", "sigma"]``
-``edgecomp.n_iter``        chord-Newton steps unrolled for ``q_cmd`` (``0`` for bpnn)
+``edgecomp.n_iter``        chord-Newton steps unrolled for ``q_cmd`` (bpnn: those of the
+                           geometric stage, ``0`` without one)
 ``edgecomp.inverse_iter``  bpnn only: fixed-point steps of the joint-map inverse in ``p``
+``edgecomp.geometric_stage`` bpnn only: JSON ``{"n_iter", "position_only", "damping"}`` or ``null``
 ``edgecomp.position_only`` ``true`` | ``false``: rows of the compensation error (not bpnn)
 ``edgecomp.damping``       λ of ``J Jᵀ + λ I`` [m²/rad²] (not bpnn)
 ``edgecomp.max_correction_rad`` divergence guard: a row whose command moved further returns q (not bpnn)
@@ -160,6 +167,7 @@ class _Setup:
     T_tracker_base: np.ndarray | None
     position_only: bool
     damping: float
+    geo: dict | None = None  # bpnn: the geometric stage {"n_iter", "position_only", "damping"} or None
 
 
 def _setup(kind, *, nominal, calibration, model, residual_spec, position_only, damping) -> _Setup:
@@ -206,9 +214,18 @@ def _setup(kind, *, nominal, calibration, model, residual_spec, position_only, d
             raise InputError(f"kind {kind!r} needs a {_SPEC_KIND[kind]!r} residual_spec, got {got!r}")
         widths = (nominal.dof,) if kind == "bpnn" else (3, 6)
         spec = check_spec(residual_spec, dof=nominal.dof, n_outputs=widths)
+    geo = None
     if kind == "bpnn":
-        base = nominal
-    return _Setup(kind, nominal, base, spec, R_res, T_tb, bool(position_only), float(damping))
+        geo = spec.pop("geometric_stage", None)
+        if geo is None:
+            base = nominal
+        elif calibration is None and model is None:
+            raise InputError(
+                "residual_spec (mlp): the BPNN was trained on the identified geometry (it has a 'geometric_stage', "
+                "BPNNCompensator(target_model=...)); give calibration= or model= (the identified model it was "
+                "trained on), or its command q_g + Δq(q_g) cannot be built"
+            )
+    return _Setup(kind, nominal, base, spec, R_res, T_tb, bool(position_only), float(damping), geo)
 
 
 # -- the Python reference -------------------------------------------------------------------
@@ -249,13 +266,21 @@ def _reference(s: _Setup, q: np.ndarray, n_iter: int, inverse_iter: int) -> tupl
     p_nom = fk_point(s.nominal, q)
     if s.kind == "bpnn":
         dq = np.asarray(_predict_spec(s.spec, q), dtype=np.float64)
-        out["q_cmd"] = q + dq
+        diag = {}
+        if s.geo is None:
+            out["q_cmd"] = q + dq
+        else:  # BPNNCompensator.command with target_model: q_g + Δq(q_g)
+            geo = hybrid_compensate(s.model, q, target_model=s.nominal, n_iter=s.geo["n_iter"],
+                                    position_only=s.geo["position_only"], damping=s.geo["damping"],
+                                    tol_pos_m=_TOL_POS_M)
+            out["q_cmd"] = geo.q_cmd + np.asarray(_predict_spec(s.spec, geo.q_cmd), dtype=np.float64)
+            diag.update(pos_err_m=geo.pos_err_m, converged=geo.converged)
         qm = q.copy()
         for k in range(inverse_iter):
             qm = q - (dq if k == 0 else _predict_spec(s.spec, qm))
-        out["p"] = fk_point(s.nominal, qm)
+        out["p"] = fk_point(s.model, qm)  # the nominal model for a model-free BPNN
         out["dp"] = out["p"] - p_nom
-        diag = {"inverse_residual_rad": np.max(np.abs(qm + _predict_spec(s.spec, qm) - q), axis=1)}
+        diag["inverse_residual_rad"] = np.max(np.abs(qm + _predict_spec(s.spec, qm) - q), axis=1)
         return out, diag
     resid = _residual_fn(s)
     res = hybrid_compensate(
@@ -371,7 +396,8 @@ def _quantiles(x: np.ndarray, scale: float, unit: str) -> dict:
 def _graph(s: _Setup, n_iter: int, inverse_iter: int):
     g = GraphBuilder(f"edgecomp_{s.kind}")
     if s.kind == "bpnn":
-        outs = bpnn_graph(g, q="q", nominal=s.nominal, spec=s.spec, inverse_iter=inverse_iter)
+        outs = bpnn_graph(g, q="q", nominal=s.nominal, spec=s.spec, inverse_iter=inverse_iter, model=s.model,
+                          geometric=s.geo)
     else:
         outs = chord_newton_graph(g, q="q", model=s.model, nominal=s.nominal, spec=s.spec, R_res=s.R_res,
                                   n_iter=n_iter, position_only=s.position_only, damping=s.damping)
@@ -401,10 +427,11 @@ def _metadata(s: _Setup, *, outputs, n_iter, inverse_iter, metrics, selftest, cr
         "edgecomp.created": created,
         "edgecomp.dof": str(s.nominal.dof),
         "edgecomp.outputs": json.dumps(list(outputs)),
-        "edgecomp.n_iter": str(0 if s.kind == "bpnn" else n_iter),
+        "edgecomp.n_iter": str(n_iter),
     }
     if s.kind == "bpnn":
         m["edgecomp.inverse_iter"] = str(inverse_iter)
+        m["edgecomp.geometric_stage"] = json.dumps(s.geo)
     else:
         m["edgecomp.position_only"] = "true" if s.position_only else "false"
         m["edgecomp.damping"] = repr(s.damping)
@@ -472,7 +499,10 @@ def build_compensator(
     qr = _region(s, region_q, n_region, seed)
     convergence = {"region_n": int(qr.shape[0]), "region": "given" if region_q is not None else "uniform in joint limits"}
     if kind == "bpnn":
-        n_iter = 0
+        if n_iter is not None and n_iter != (0 if s.geo is None else s.geo["n_iter"]):
+            raise InputError(f"n_iter: a bpnn export takes the chord-Newton steps of the spec's geometric stage "
+                             f"({0 if s.geo is None else s.geo['n_iter']}), got {n_iter!r}")
+        n_iter = 0 if s.geo is None else s.geo["n_iter"]
         inverse_iter = choose_inverse_iter(s, qr) if inverse_iter is None else _check_iter("inverse_iter", inverse_iter, 100)
     else:
         inverse_iter = 0
@@ -492,6 +522,11 @@ def build_compensator(
         convergence.update({"inverse_iter": inverse_iter, **_quantiles(diag["inverse_residual_rad"], 1.0, "rad"),
                             "tolerance_rad": _TOL_INVERSE_RAD})
         ok = np.ones(qr.shape[0], dtype=bool)
+        if s.geo is not None:
+            ok = diag["converged"]
+            convergence["geometric_stage"] = {
+                **s.geo, "tolerance_um": _TOL_POS_M * 1e6, "converged_fraction": float(np.mean(ok)),
+                **_quantiles(diag["pos_err_m"], 1e6, "um")}
     else:
         ok = diag["converged"]
         convergence.update({"n_iter": n_iter, "position_only": s.position_only, "tolerance_um": _TOL_POS_M * 1e6,

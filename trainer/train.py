@@ -8,7 +8,10 @@ Stages:
    on the same data (``trainer.identify``).
 2. **Residual** (``gpr``, ``elm``): ``y = p_measured − fk_point(cal.world_model(), q)``
    in the data's frame, the estimator fitted on it. ``bpnn``: the joint map of
-   the IK trick on the measured poses (registered to the base frame first).
+   the IK trick on the identified model (``BPNNCompensator(cal.robot,
+   target_model=nominal)``) and the measured poses registered to its frame
+   (the nominal model's world); the command is ``q_g + Δq(q_g)``, ``q_g`` the
+   geometric compensation.
    ``geometric``: none.
 3. **Held-out statistics** (``holdout``): CONTRACT form per stage — nominal,
    geometric, hybrid (``p`` of the compensator, in the data's frame).
@@ -124,7 +127,11 @@ def T_data_world(cal) -> np.ndarray:
 
 
 def _bpnn_targets(cal, data: Measurements) -> np.ndarray:
-    """Measured tool poses ``(n, 4, 4)`` (or points ``(n, 3)``) in the nominal model's world frame."""
+    """Measured tool poses ``(n, 4, 4)`` (or points ``(n, 3)``) in the nominal model's world frame.
+
+    That is also the world frame of ``cal.robot`` (the identified model the BPNN's
+    IK trick runs on): ``T_data_world`` maps it to the data's frame.
+    """
     from runtime.transforms import invert_T
 
     _positions(data)
@@ -197,8 +204,11 @@ def train_compensator(
         from .bpnn import BPNNCompensator
 
         targets = _bpnn_targets(calibration, data)
-        say("training the BPNN joint map (IK trick)")
-        est = BPNNCompensator(nominal, random_state=seed, **(options or {}))
+        say("training the BPNN joint map (IK trick) on the identified geometry")
+        # robot = the identified model (the IK trick runs on it; the targets are in its
+        # world frame, the nominal's), target_model = the nominal model (the desired pose):
+        # the command is q_g + Δq(q_g), q_g the geometric compensation
+        est = BPNNCompensator(calibration.robot, target_model=nominal, random_state=seed, **(options or {}))
         est.fit(data.q, targets)
         residual_spec = est.to_spec()
     timings["residual_s"] = time.perf_counter() - t

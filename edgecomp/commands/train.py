@@ -16,14 +16,14 @@ file the edge box needs (see 'edgecomp compensate', 'edgecomp run').
                      points in the region the robot works in (edgecomp plan).
   --model elm        geometric + extreme-learning-machine residual (elm paper);
                      needs many points (~1000) in the working region.
-  --model bpnn       joint-space network q -> dq trained with the IK trick on
-                     measured 6D poses (pose or smr3; points: orientation held
-                     at nominal) on the nominal model, as in the bpnn paper.
-                     The command for a nominal target q is q + dq(q). It needs
-                     thousands of poses (motion decomposition) and suits robots
-                     whose nominal error is already small; with mm-level
-                     geometric errors the geometric model is usually better
-                     (see bench/bpnn-results.md) — check with --holdout.
+  --model bpnn       identified geometry + a joint-space network q -> dq
+                     trained with the IK trick (bpnn paper) on the identified
+                     model and measured 6D poses (pose or smr3; points:
+                     orientation held at nominal). The command for a nominal
+                     target q is q_g + dq(q_g), q_g the geometric command; the
+                     network learns what the geometry leaves (compliance,
+                     gears). Check the gain over geometric with --holdout
+                     (see bench/bpnn-results.md).
   --model imu        the IMU TCP-position estimator (imu paper; docs/imu.md)
                      from an IMU recording ('edgecomp simulate --kind imu'):
                      an MLP on feature windows, grid search with time-series

@@ -22,7 +22,10 @@ of the forward output ``p``.
 
 BPNN: ``q_cmd = q + Δq(q)``; the forward model inverts the joint map,
 ``q_m = q − Δq(q_m)`` by fixed-point steps from ``q_m = q`` (``inverse_iter``
-of them), ``p = fk_point(nominal, q_m)``.
+of them), ``p = fk_point(nominal, q_m)``. With a geometric stage (a BPNN trained
+on the identified geometry, ``BPNNCompensator(target_model=...)``): ``q_g`` = the
+chord-Newton command of the identified model (:func:`chord_newton_q_cmd`),
+``q_cmd = q_g + Δq(q_g)``, ``p = fk_point(identified, q_m)``.
 """
 
 from __future__ import annotations
@@ -37,7 +40,7 @@ from .builder import GraphBuilder
 from .residuals import gpr_sigma, mlp, residual_rows
 from .solve import solve_spd
 
-__all__ = ["chord_newton_graph", "bpnn_graph", "error_map"]
+__all__ = ["chord_newton_graph", "chord_newton_q_cmd", "bpnn_graph", "error_map"]
 
 
 def error_map(rows: int, k_res: int) -> np.ndarray:
@@ -53,29 +56,12 @@ def error_map(rows: int, k_res: int) -> np.ndarray:
     return G
 
 
-def chord_newton_graph(
-    g: GraphBuilder,
-    *,
-    q: str,
-    model: RobotModel,
-    nominal: RobotModel,
-    spec: dict | None,
-    R_res,
-    n_iter: int,
-    position_only: bool,
-    damping: float,
-) -> dict:
-    """Outputs ``q_cmd (N, dof)``, ``p (N, 3)``, ``dp (N, 3)`` (and ``sigma (N, 1)`` for GPR).
-
-    ``model`` is the identified model in the frame of ``p`` (the robot base
-    frame), ``spec`` a checked GPR / ELM spec or ``None``, ``R_res`` the rotation
-    from the spec's frame to that frame (``None``: the same frame).
-    """
+def _chord_newton(g, *, q3, model, nominal, spec, R_res, n_iter, position_only, damping):
+    """The chord-Newton command ``c (N, 1, dof)`` (divergence guard applied) and the pieces reused by the outputs."""
     dof = model.dof
     rows = 3 if position_only else 6
     k_res = 0 if spec is None else (6 if rows == 6 and spec["y_scale"].shape[0] == 6 else 3)
 
-    q3 = g.reshape(q, [0, 1, dof])
     T_des = kin.forward(g, nominal, q3)
     p_des = kin.position(g, T_des)  # (N, 1, 3)
     T0, frames = kin.forward(g, model, q3, frames=True)
@@ -111,26 +97,78 @@ def chord_newton_graph(
     dev = g.op("ReduceMax", g.op("Abs", g.op("Sub", c, q3)), axes=[1, 2], keepdims=1)  # (N, 1, 1)
     wild = g.op("Not", g.op("LessOrEqual", dev, g.const(np.array(MAX_CORRECTION_RAD))))
     c = g.op("Where", wild, q3, c)
-    out = {"q_cmd": g.reshape(c, [0, dof])}
+    return {"c": c, "p_des": p_des, "T0": T0, "res0": res0, "K0": K0, "k_res": k_res}
 
-    p = kin.position(g, T0)
+
+def chord_newton_q_cmd(
+    g: GraphBuilder, *, q: str, model: RobotModel, nominal: RobotModel, n_iter: int, position_only: bool,
+    damping: float,
+) -> str:
+    """The geometric command alone: ``q_cmd (N, dof)`` of the identified ``model`` towards ``fk_tool(nominal, q)``."""
+    q3 = g.reshape(q, [0, 1, model.dof])
+    parts = _chord_newton(g, q3=q3, model=model, nominal=nominal, spec=None, R_res=None, n_iter=n_iter,
+                          position_only=position_only, damping=damping)
+    return g.reshape(parts["c"], [0, model.dof])
+
+
+def chord_newton_graph(
+    g: GraphBuilder,
+    *,
+    q: str,
+    model: RobotModel,
+    nominal: RobotModel,
+    spec: dict | None,
+    R_res,
+    n_iter: int,
+    position_only: bool,
+    damping: float,
+) -> dict:
+    """Outputs ``q_cmd (N, dof)``, ``p (N, 3)``, ``dp (N, 3)`` (and ``sigma (N, 1)`` for GPR).
+
+    ``model`` is the identified model in the frame of ``p`` (the robot base
+    frame), ``spec`` a checked GPR / ELM spec or ``None``, ``R_res`` the rotation
+    from the spec's frame to that frame (``None``: the same frame).
+    """
+    dof = model.dof
+    q3 = g.reshape(q, [0, 1, dof])
+    parts = _chord_newton(g, q3=q3, model=model, nominal=nominal, spec=spec, R_res=R_res, n_iter=n_iter,
+                          position_only=position_only, damping=damping)
+    res0, k_res = parts["res0"], parts["k_res"]
+    out = {"q_cmd": g.reshape(parts["c"], [0, dof])}
+
+    p = kin.position(g, parts["T0"])
     if res0 is not None:
         p = g.op("Add", p, res0 if k_res == 3 else g.slice(res0, [2], [0], [3]))
     out["p"] = g.reshape(p, [0, 3])
-    out["dp"] = g.reshape(g.op("Sub", p, p_des), [0, 3])
+    out["dp"] = g.reshape(g.op("Sub", p, parts["p_des"]), [0, 3])
     if spec is not None and spec["kind"] == "gpr":
-        out["sigma"] = gpr_sigma(g, spec, K0)
+        out["sigma"] = gpr_sigma(g, spec, parts["K0"])
     return out
 
 
-def bpnn_graph(g: GraphBuilder, *, q: str, nominal: RobotModel, spec: dict, inverse_iter: int) -> dict:
-    """Outputs ``q_cmd = q + Δq(q)``, ``p = fk_point(nominal, q_m)``, ``dp = p − fk_point(nominal, q)``."""
+def bpnn_graph(g: GraphBuilder, *, q: str, nominal: RobotModel, spec: dict, inverse_iter: int,
+               model: RobotModel | None = None, geometric: dict | None = None) -> dict:
+    """Outputs ``q_cmd``, ``p``, ``dp = p − fk_point(nominal, q)``.
+
+    Model-free (``geometric=None``): ``q_cmd = q + Δq(q)``, ``p = fk_point(nominal, q_m)``.
+    With a geometric stage (``geometric = {"n_iter", "position_only", "damping"}``,
+    ``model`` the identified model): ``q_g`` = chord-Newton of ``model`` towards
+    ``fk_tool(nominal, q)``, ``q_cmd = q_g + Δq(q_g)``, ``p = fk_point(model, q_m)``.
+    In both ``q_m + Δq(q_m) = q`` by ``inverse_iter`` fixed-point steps from ``q_m = q``.
+    """
+    fk_model = nominal
     dq = mlp(g, spec, q)
-    out = {"q_cmd": g.op("Add", q, dq)}
+    if geometric is None:
+        out = {"q_cmd": g.op("Add", q, dq)}
+    else:
+        fk_model = model
+        qg = chord_newton_q_cmd(g, q=q, model=model, nominal=nominal, n_iter=int(geometric["n_iter"]),
+                                position_only=bool(geometric["position_only"]), damping=float(geometric["damping"]))
+        out = {"q_cmd": g.op("Add", qg, mlp(g, spec, qg))}
     qm = q
     for k in range(inverse_iter):
         qm = g.op("Sub", q, dq if k == 0 else mlp(g, spec, qm))
-    p = kin.position(g, kin.forward(g, nominal, qm))
+    p = kin.position(g, kin.forward(g, fk_model, qm))
     p_nom = kin.position(g, kin.forward(g, nominal, q))
     out["p"] = g.reshape(p, [0, 3])
     out["dp"] = g.reshape(g.op("Sub", p, p_nom), [0, 3])

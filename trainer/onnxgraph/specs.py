@@ -12,7 +12,9 @@ The keys and formulas are those of the interfaces note (issue 3):
   "activation": tanh|relu|sigmoid|linear}, ...]``, ``y_offset, y_scale``.
 
 Inputs are scaled ``x_s = (q - x_offset) / x_scale``, outputs unscaled
-``y = y_s * y_scale + y_offset``. Unknown keys are ignored.
+``y = y_s * y_scale + y_offset``. Unknown keys are ignored. An ``mlp`` spec may
+carry ``geometric_stage`` ``{"n_iter", "position_only"[, "damping"]}``
+(``BPNNCompensator(target_model=...)``): checked and kept.
 """
 
 from __future__ import annotations
@@ -80,12 +82,11 @@ def check_spec(spec, *, dof: int, n_outputs=None, where: str = "residual_spec") 
     if kind not in SPEC_KINDS:
         raise InputError(f"{where}: 'kind' must be one of {SPEC_KINDS}, got {kind!r}")
     where = f"{where} ({kind})"
+    geo = None
     if "geometric_stage" in spec:
-        # BPNNCompensator(target_model=...) commands q_g + dq(q_g) with q_g from the
-        # geometric compensation; the bpnn graph builds q + dq(q) only, so exporting
-        # such a spec would silently drop the geometric stage
-        raise InputError(f"{where}: a BPNN with a geometric stage (target_model) cannot be exported yet; "
-                         "train it model-free (without target_model)")
+        # BPNNCompensator(target_model=...): the command is q_g + dq(q_g), q_g the
+        # chord-Newton geometric compensation on the identified model
+        geo = _geometric_stage(spec["geometric_stage"], kind, where)
     out = {"kind": kind}
     out["x_offset"] = _array(spec, "x_offset", (dof,), where)
     out["x_scale"] = _array(spec, "x_scale", (dof,), where, positive=True)
@@ -138,5 +139,32 @@ def check_spec(spec, *, dof: int, n_outputs=None, where: str = "residual_spec") 
     out["y_scale"] = _array(spec, "y_scale", (k,), where)
     if n_outputs is not None and k not in n_outputs:
         raise InputError(f"{where}: has {k} outputs, expected {' or '.join(map(str, n_outputs))}")
+    if geo is not None:
+        out["geometric_stage"] = geo
     return out
+
+
+def _geometric_stage(stage, kind: str, where: str) -> dict:
+    """``{"n_iter": int 0..100, "position_only": bool, "damping": float >= 0}`` of a BPNN's geometric stage.
+
+    ``damping`` is optional (default: that of :func:`trainer.compensation.hybrid_compensate`,
+    which ``BPNNCompensator.geometric_stage`` calls with its default).
+    """
+    w = f"{where} 'geometric_stage'"
+    if kind != "mlp":
+        raise InputError(f"{w}: only an 'mlp' (BPNN) spec can have a geometric stage")
+    if not isinstance(stage, dict):
+        raise InputError(f"{w}: expected a dict with 'n_iter' and 'position_only', got {type(stage).__name__}")
+    n = stage.get("n_iter")
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or not 0 <= n <= 100:
+        raise InputError(f"{w}: 'n_iter' must be an integer in 0..100, got {n!r}")
+    po = stage.get("position_only")
+    if not isinstance(po, (bool, np.bool_)):
+        raise InputError(f"{w}: 'position_only' must be true or false, got {po!r}")
+    from ..compensation import DEFAULT_DAMPING
+
+    d = stage.get("damping", DEFAULT_DAMPING)
+    if isinstance(d, bool) or not isinstance(d, (int, float, np.floating, np.integer)) or not math.isfinite(d) or d < 0:
+        raise InputError(f"{w}: 'damping' must be a finite number >= 0, got {d!r}")
+    return {"n_iter": int(n), "position_only": bool(po), "damping": float(d)}
 
